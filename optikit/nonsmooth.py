@@ -16,8 +16,12 @@ Smooth forms:
 * ``fmax(a, b) = (a + b + sqrt((a - b)^2 + eps^2)) / 2`` (error <= eps/2),
 * ``fmin(a, b) = (a + b - sqrt((a - b)^2 + eps^2)) / 2``,
 * ``fabs(a) = sqrt(a^2 + eps^2)``,
-* ``if_else(c, a, b)`` with ``c`` given as a *signed margin* ``m`` (``c = m > 0``):
-  a logistic blend ``s a + (1 - s) b``, ``s = 1 / (1 + exp(-m / eps))``.
+* ``where_positive(m, a, b)`` (``a`` where ``m > 0``): a logistic blend
+  ``s a + (1 - s) b``, ``s = 1 / (1 + exp(-m / eps))``.
+
+``eps`` set by :func:`smoothing` is relative: each call site passes ``scale``,
+the typical magnitude of its argument in its own unit (newtons, amperes, ...),
+and the width used is ``eps * scale``.
 
 We write these by hand rather than use ``casadi.fmax`` directly because numpy
 arrays and CasADi symbols need different calls and because CasADi has no
@@ -83,9 +87,9 @@ def sqrt(a):
     return ca.sqrt(a) if is_symbolic(a) else np.sqrt(a)
 
 
-def fmax(a, b):
-    """Element-wise maximum (smoothed under :func:`smoothing`)."""
-    eps = _EPS.get()
+def fmax(a, b, scale: float = 1.0):
+    """Element-wise maximum (smoothed under :func:`smoothing`, width ``eps*scale``)."""
+    eps = _EPS.get() * scale
     if eps > 0.0:
         return 0.5 * (a + b + sqrt((a - b) ** 2 + eps**2))
     if is_symbolic(a, b):
@@ -93,9 +97,9 @@ def fmax(a, b):
     return np.maximum(a, b)
 
 
-def fmin(a, b):
-    """Element-wise minimum (smoothed under :func:`smoothing`)."""
-    eps = _EPS.get()
+def fmin(a, b, scale: float = 1.0):
+    """Element-wise minimum (smoothed under :func:`smoothing`, width ``eps*scale``)."""
+    eps = _EPS.get() * scale
     if eps > 0.0:
         return 0.5 * (a + b - sqrt((a - b) ** 2 + eps**2))
     if is_symbolic(a, b):
@@ -103,9 +107,9 @@ def fmin(a, b):
     return np.minimum(a, b)
 
 
-def fabs(a):
-    """Absolute value (smoothed under :func:`smoothing`)."""
-    eps = _EPS.get()
+def fabs(a, scale: float = 1.0):
+    """Absolute value (smoothed under :func:`smoothing`, width ``eps*scale``)."""
+    eps = _EPS.get() * scale
     if eps > 0.0:
         return sqrt(a**2 + eps**2)
     if is_symbolic(a):
@@ -113,12 +117,12 @@ def fabs(a):
     return np.abs(a)
 
 
-def clip(a, lo, hi):
+def clip(a, lo, hi, scale: float = 1.0):
     """``min(max(a, lo), hi)``."""
-    return fmin(fmax(a, lo), hi)
+    return fmin(fmax(a, lo, scale), hi, scale)
 
 
-def where_positive(margin, a, b):
+def where_positive(margin, a, b, scale: float = 1.0):
     """``a`` where ``margin > 0``, else ``b`` (logistic blend under :func:`smoothing`).
 
     Parameters
@@ -128,8 +132,10 @@ def where_positive(margin, a, b):
         units set the meaning of the smoothing width.
     a, b
         Values of the two branches.
+    scale
+        Typical magnitude of ``margin``; the smoothing width is ``eps * scale``.
     """
-    eps = _EPS.get()
+    eps = _EPS.get() * scale
     if eps > 0.0:
         if is_symbolic(margin, a, b):
             s = 0.5 + 0.5 * ca.tanh(0.5 * margin / eps)

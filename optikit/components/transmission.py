@@ -1,0 +1,42 @@
+"""Fixed-ratio transmission (thesis eqs 2.4, 2.5): the loss always opposes the power flow."""
+
+from __future__ import annotations
+
+from optikit.nonsmooth import where_positive
+
+
+def motor_speed_rad_s(speed_mps, gear_ratio, wheel_radius_m):
+    """Motor speed ω = v GR / r_w (eq 2.5 in rad/s). [rad/s]"""
+    return speed_mps * gear_ratio / wheel_radius_m
+
+
+def vehicle_speed_mps(omega_rad_s, gear_ratio, wheel_radius_m):
+    """Vehicle speed from motor speed, the inverse of :func:`motor_speed_rad_s`. [m/s]"""
+    return omega_rad_s * wheel_radius_m / gear_ratio
+
+
+def motor_torque_nm(wheel_force_n, gear_ratio, wheel_radius_m, efficiency, scale_n: float = 1000.0):
+    """Motor torque that produces ``wheel_force_n`` at the wheels. [N·m]
+
+    Driving (F > 0): T = F r_w / (GR η); regenerating (F < 0): T = F r_w η / GR.
+    """
+    base = wheel_force_n * wheel_radius_m / gear_ratio
+    return where_positive(wheel_force_n, base / efficiency, base * efficiency, scale_n)
+
+
+def wheel_force_n(motor_torque_nm, gear_ratio, wheel_radius_m, efficiency, scale_nm: float = 100.0):
+    """Wheel force produced by ``motor_torque_nm`` (eq 2.4 when driving). [N]
+
+    Driving (T > 0): F = T GR η / r_w; regenerating (T < 0): F = T GR / (r_w η).
+    """
+    base = motor_torque_nm * gear_ratio / wheel_radius_m
+    return where_positive(motor_torque_nm, base * efficiency, base / efficiency, scale_nm)
+
+
+def loss_w(wheel_force_n, speed_mps, efficiency, scale_n: float = 1000.0):
+    """Power lost in the transmission for a given wheel force at speed ``v``. [W]
+
+    Driving: F v (1/η - 1); regenerating: |F| v (1 - η).
+    """
+    p = wheel_force_n * speed_mps
+    return where_positive(wheel_force_n, p * (1.0 / efficiency - 1.0), -p * (1.0 - efficiency), scale_n)

@@ -1,0 +1,612 @@
+"""Parameter sets and problem files: frozen dataclasses built from TOML.
+
+Every dimensional field carries its SI unit in its name.  Each field's
+metadata holds its documentation, unit, allowed range and, for values that are
+assumptions, the source of the assumption; :func:`from_mapping` checks types
+and ranges and rejects unknown keys with a "did you mean" suggestion, naming
+the file and the field.
+
+The dataclasses are plain containers: the physics reads their attributes, so
+a copy with CasADi symbols in some fields (``dataclasses.replace``) is how the
+backward model makes parameters differentiable.
+
+Parameter sets (``optikit/data/params/*.toml``) are referenced by name from a
+problem file, which may override any field::
+
+    [truck]
+    base = "daf-cf-electric"
+    mass_kg = 37000
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from optikit.errors import ConfigError, did_you_mean
+
+__all__ = [
+    "Truck",
+    "Motor",
+    "Inverter",
+    "Battery",
+    "Powertrain",
+    "Problem",
+    "from_mapping",
+    "load_param_set",
+    "param_set_names",
+    "load_problem",
+    "problem_from_dict",
+    "spec",
+    "field_info",
+]
+
+PARAMS_DIR = Path(__file__).parent / "data" / "params"
+
+
+def spec(default, doc: str, unit: str = "-", lo: float | None = None, hi: float | None = None,
+         lo_open: bool = False, source: str = "", choices: tuple | None = None):
+    """A dataclass field with documentation, unit, allowed range and source."""
+    meta = {"doc": doc, "unit": unit, "lo": lo, "hi": hi, "lo_open": lo_open, "source": source,
+            "choices": choices}
+    if isinstance(default, list):
+        return field(default=tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def field_info(cls) -> dict[str, dict]:
+    """Metadata of every field of a parameter dataclass."""
+    return {f.name: dict(f.metadata) for f in dataclasses.fields(cls)}
+
+
+def _range_text(meta: dict) -> str:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    unit = meta.get("unit", "-")
+    u = "" if unit in ("-", "") else f" {unit}"
+    if lo is not None and hi is not None:
+        return f"{'(' if meta.get('lo_open') else '['}{lo:g}, {hi:g}]{u}"
+    if lo is not None:
+        return f"{'>' if meta.get('lo_open') else '>='} {lo:g}{u}"
+    if hi is not None:
+        return f"<= {hi:g}{u}"
+    return "any"
+
+
+def _check_value(cls_name: str, name: str, value: Any, typ, meta: dict, source: str | None):
+    where = f"{cls_name}.{name}"
+    choices = meta.get("choices")
+    if typ in ("float", float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"field '{where}': expected a number, got {type(value).__name__} {value!r}", source)
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"field '{where}': {value!r} is not finite; allowed {_range_text(meta)}", source)
+        lo, hi = meta.get("lo"), meta.get("hi")
+        bad = (lo is not None and (value < lo or (meta.get("lo_open") and value <= lo))) or (
+            hi is not None and value > hi
+        )
+        if bad:
+            raise ConfigError(f"field '{where}': {value:g} is outside the allowed {_range_text(meta)}", source)
+        return value
+    if typ in ("int", int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"field '{where}': expected an integer, got {value!r}", source)
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise ConfigError(f"field '{where}': {value} is outside the allowed {_range_text(meta)}", source)
+        return value
+    if typ in ("bool", bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"field '{where}': expected true or false, got {value!r}", source)
+        return value
+    if typ in ("str", str):
+        if not isinstance(value, str):
+            raise ConfigError(f"field '{where}': expected a string, got {value!r}", source)
+        if choices and value not in choices:
+            raise ConfigError(
+                f"field '{where}': '{value}' is not one of {', '.join(choices)}{did_you_mean(value, choices)}",
+                source,
+            )
+        return value
+    if typ in ("tuple[float, ...]", tuple) or str(typ) == "tuple[float, ...]":
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+        ):
+            raise ConfigError(f"field '{where}': expected a list of numbers, got {value!r}", source)
+        vals = tuple(float(v) for v in value)
+        if not all(math.isfinite(v) for v in vals):
+            raise ConfigError(f"field '{where}': values must be finite, got {value!r}", source)
+        lo = meta.get("lo")
+        if lo is not None and any(v < lo for v in vals):
+            raise ConfigError(f"field '{where}': values must be {_range_text(meta)}, got {value!r}", source)
+        return vals
+    raise TypeError(f"unsupported field type {typ!r} for {where}")  # programming error
+
+
+def from_mapping(cls, data: dict, source: str | None = None, base: Any = None, section: str | None = None):
+    """Build a parameter dataclass from a mapping, checking every key and value.
+
+    Parameters
+    ----------
+    cls
+        The dataclass.
+    data
+        Keys and values (from TOML).
+    source
+        File name for messages.
+    base
+        An instance whose values are the defaults (for overrides).
+    section
+        Name of the TOML table, used in messages.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"section '{section or cls.__name__}' must be a table, got {data!r}", source)
+    hints = {f.name: f for f in dataclasses.fields(cls)}
+    types = get_type_hints(cls)
+    kwargs = {}
+    label = section or cls.__name__.lower()
+    for key, value in data.items():
+        if key not in hints or not hints[key].init:
+            raise ConfigError(
+                f"unknown key '{label}.{key}'{did_you_mean(key, [k for k, f in hints.items() if f.init])}", source
+            )
+        kwargs[key] = _check_value(label, key, value, types[key], dict(hints[key].metadata), source)
+    if base is not None:
+        obj = dataclasses.replace(base, **kwargs)
+    else:
+        missing = [
+            n for n, f in hints.items()
+            if f.init and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            and n not in kwargs
+        ]
+        if missing:
+            raise ConfigError(f"section '{label}' is missing required field(s): {', '.join(missing)}", source)
+        obj = cls(**kwargs)
+    check = getattr(obj, "validate", None)
+    if check:
+        check(source)
+    return obj
+
+
+# --------------------------------------------------------------------------
+# Parameter dataclasses
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Truck:
+    """Vehicle body and road-load parameters (thesis tables 2.1 and 5.1)."""
+
+    name: str = spec("truck", "Name of the parameter set.")
+    mass_kg: float = spec(25000.0, "Test mass of the whole vehicle (thesis reference, table 5.1).", "kg", 0.0, 100000.0,
+                          lo_open=True, source="thesis table 5.1")
+    gvm_kg: float = spec(9700.0, "Gross vehicle mass (tractor).", "kg", 0.0, 100000.0, lo_open=True,
+                         source="thesis table 2.1")
+    gcm_kg: float = spec(37000.0, "Gross combination mass.", "kg", 0.0, 100000.0, lo_open=True,
+                         source="thesis table 2.1")
+    frontal_area_m2: float = spec(7.2, "Frontal area.", "m²", 0.0, 30.0, lo_open=True, source="thesis table 2.1")
+    drag_coefficient: float = spec(0.6, "Aerodynamic drag coefficient with aerodynamic aids.", "-", 0.0, 3.0,
+                                   lo_open=True, source="assumption: public value for a tractor-trailer with aids "
+                                   "(thesis gives 1 p.u.)")
+    rolling_resistance: float = spec(0.007, "Tyre rolling-resistance coefficient c_r.", "-", 0.0, 0.1,
+                                     source="assumption: public value (thesis gives 1 p.u.)")
+    wheel_radius_m: float = spec(0.4748, "Dynamic wheel radius (315/60R22.5).", "m", 0.1, 2.0,
+                                 source="thesis table 2.1")
+    air_density_kg_m3: float = spec(1.2, "Air density.", "kg/m³", 0.0, 2.0, lo_open=True, source="assumption")
+    gravity_mps2: float = spec(9.81, "Gravitational acceleration.", "m/s²", 9.0, 10.5, source="assumption")
+    wind_speed_mps: float = spec(0.0, "Head-wind speed (thesis neglects it).", "m/s", -50.0, 50.0,
+                                 source="thesis eq 2.2")
+    rotating_mass_factor: float = spec(1.0, "Equivalent-mass factor for rotating inertia (1 = none, as the thesis).",
+                                       "-", 1.0, 2.0, source="thesis")
+    tyre_road_friction: float = spec(0.8, "Tyre-road friction coefficient μ for F_b,max = μ M g (eq 3.15).", "-",
+                                     0.0, 1.5, lo_open=True, source="assumption: dry asphalt")
+    front_brake_share: float = spec(0.3, "Front-axle share of friction braking in serial blending (30:70).", "-",
+                                    0.0, 1.0, source="thesis section 3.5")
+    aux_power_w: float = spec(12500.0, "Constant auxiliary power.", "W", 0.0, 200000.0, source="thesis table 5.1")
+
+    @property
+    def cd_a_m2(self):
+        """Drag area C_d·A. [m²]"""
+        return self.drag_coefficient * self.frontal_area_m2
+
+
+@dataclass(frozen=True)
+class Motor:
+    """Permanent-magnet synchronous motor: envelope and loss constants (eq 3.9)."""
+
+    name: str = spec("motor", "Name of the parameter set.")
+    max_torque_nm: float = spec(3800.0, "Peak torque.", "N·m", 0.0, 50000.0, lo_open=True, source="thesis table 3.1")
+    max_current_a: float = spec(600.0, "Phase current (amplitude) at peak torque.", "A", 0.0, 10000.0, lo_open=True,
+                                source="thesis table 3.1")
+    peak_power_w: float = spec(240000.0, "Peak mechanical power.", "W", 0.0, 5e6, lo_open=True,
+                               source="thesis table 3.1")
+    regen_power_w: float = spec(0.0, "Peak generating power P_gen of eq 3.14; 0 means equal to peak_power_w.", "W",
+                                0.0, 5e6, source="thesis eq 3.14 (P_gen = P_max by default)")
+    max_speed_rpm: float = spec(3500.0, "Maximum speed.", "rpm", 0.0, 50000.0, lo_open=True,
+                                source="thesis table 3.1")
+    rated_voltage_v: float = spec(650.0, "Rated voltage (sets the corner speed V/k_T).", "V", 0.0, 2000.0,
+                                  lo_open=True, source="thesis table 3.1")
+    mass_kg: float = spec(480.0, "Motor mass.", "kg", 0.0, 5000.0, source="thesis table 3.1")
+    k_c: float = spec(0.001882, "Copper-loss constant (P_cu = k_c (k_T I)²).", "W/(N·m)²", 0.0, 1.0,
+                      source="thesis PSO, section 3.2.2")
+    k_h: float = spec(14.7255, "Hysteresis (and friction) loss constant (k_h ω).", "W·s/rad", 0.0, 1e4,
+                      source="thesis PSO, section 3.2.2")
+    k_ed: float = spec(0.003641, "Eddy-current loss constant (k_ed ω²).", "W·s²/rad²", 0.0, 1e2,
+                       source="thesis PSO, section 3.2.2")
+    k_w: float = spec(1.7761e-5, "Windage loss constant (k_w ω³).", "W·s³/rad³", 0.0, 1.0,
+                      source="thesis PSO, section 3.2.2")
+
+    @property
+    def max_speed_rad_s(self):
+        """Maximum speed. [rad/s]"""
+        return self.max_speed_rpm * (2.0 * math.pi / 60.0)
+
+    @property
+    def generating_power_w(self):
+        """P_gen of eq 3.14. [W]"""
+        return self.regen_power_w if self.regen_power_w > 0 else self.peak_power_w
+
+    def scaled(self, s):
+        """The same motor scaled in torque by ``s`` (sizing studies).
+
+        T_max, P_max, P_gen, I_max and the speed-loss constants k_h, k_ed, k_w
+        scale with ``s``, the copper constant with ``1/s`` (k_T and the corner
+        speed are unchanged), the mass with ``s``.  ``s`` may be a CasADi symbol.
+        """
+        regen = self.regen_power_w if self.regen_power_w > 0 else self.peak_power_w
+        return dataclasses.replace(
+            self,
+            max_torque_nm=self.max_torque_nm * s,
+            max_current_a=self.max_current_a * s,
+            peak_power_w=self.peak_power_w * s,
+            regen_power_w=regen * s,
+            k_c=self.k_c / s,
+            k_h=self.k_h * s,
+            k_ed=self.k_ed * s,
+            k_w=self.k_w * s,
+            mass_kg=self.mass_kg * s,
+        )
+
+
+@dataclass(frozen=True)
+class Inverter:
+    """Two-level three-phase IGBT inverter with sinusoidal PWM (thesis chapter 4)."""
+
+    name: str = spec("inverter", "Name of the parameter set.")
+    switching_frequency_hz: float = spec(6000.0, "PWM switching frequency.", "Hz", 0.0, 1e6, lo_open=True,
+                                         source="thesis section 4.2")
+    dc_voltage_v: float = spec(650.0, "DC-link voltage V_DC.", "V", 0.0, 2000.0, lo_open=True,
+                               source="thesis section 4.2")
+    v_ref_v: float = spec(600.0, "Datasheet reference voltage of the switching energies.", "V", 0.0, 2000.0,
+                          lo_open=True, source="SKiM600GD126DLM datasheet via thesis")
+    i_ref_a: float = spec(600.0, "Datasheet reference current of the switching energies.", "A", 0.0, 10000.0,
+                          lo_open=True, source="SKiM600GD126DLM datasheet via thesis")
+    table_current_a: tuple[float, ...] = spec([100.0, 200.0, 300.0, 400.0, 500.0, 600.0],
+                                              "Currents of the switching-energy table.", "A", 0.0,
+                                              source="thesis table 4.1")
+    e_on_mj: tuple[float, ...] = spec([10.0, 18.0, 25.0, 35.0, 42.0, 52.0], "IGBT turn-on energy.", "mJ", 0.0,
+                                      source="thesis table 4.1")
+    e_off_mj: tuple[float, ...] = spec([15.0, 26.0, 40.0, 54.0, 68.0, 80.0], "IGBT turn-off energy.", "mJ", 0.0,
+                                       source="thesis table 4.1")
+    e_rr_mj: tuple[float, ...] = spec([8.0, 12.0, 18.0, 20.0, 22.0, 23.0], "Diode reverse-recovery energy.", "mJ",
+                                      0.0, source="thesis table 4.1")
+    igbt_v0_v: float = spec(0.9, "IGBT on-state threshold voltage V_CE0.", "V", 0.0, 10.0,
+                            source="assumption: representative 1200 V/600 A trench IGBT at 125 °C")
+    igbt_r_ohm: float = spec(0.002, "IGBT on-state resistance r_CE.", "Ω", 0.0, 1.0,
+                             source="assumption: representative 1200 V/600 A trench IGBT at 125 °C")
+    diode_v0_v: float = spec(1.0, "Diode threshold voltage V_F0.", "V", 0.0, 10.0,
+                             source="assumption: representative 1200 V/600 A module at 125 °C")
+    diode_r_ohm: float = spec(0.0014, "Diode on-state resistance r_F.", "Ω", 0.0, 1.0,
+                              source="assumption: representative 1200 V/600 A module at 125 °C")
+    k_i_igbt: float = spec(1.0, "Current exponent of IGBT switching loss.", "-", 0.0, 3.0, source="thesis eq 4.11")
+    k_v_igbt: float = spec(1.35, "Voltage exponent of IGBT switching loss.", "-", 0.0, 3.0, source="thesis eq 4.11")
+    k_i_diode: float = spec(0.6, "Current exponent of diode switching loss.", "-", 0.0, 3.0, source="thesis eq 4.11")
+    k_v_diode: float = spec(0.6, "Voltage exponent of diode switching loss.", "-", 0.0, 3.0, source="thesis eq 4.11")
+    cos_phi_motoring: float = spec(0.9, "Power factor when motoring.", "-", 0.0, 1.0, source="issue 2 (assumption)")
+    cos_phi_generating: float = spec(-0.9, "Power factor when generating.", "-", -1.0, 0.0,
+                                     source="issue 2 (assumption)")
+    n_switches: float = spec(6.0, "Number of IGBT/diode pairs (eq 4.13).", "-", 1.0, 60.0, source="thesis eq 4.13")
+
+    def validate(self, source=None):
+        n = len(self.table_current_a)
+        for name in ("e_on_mj", "e_off_mj", "e_rr_mj"):
+            if len(getattr(self, name)) != n:
+                raise ConfigError(f"field 'inverter.{name}': needs {n} values like table_current_a", source)
+        if any(b <= a for a, b in zip(self.table_current_a, self.table_current_a[1:])):
+            raise ConfigError("field 'inverter.table_current_a': currents must increase", source)
+        if not (self.table_current_a[0] <= self.i_ref_a <= self.table_current_a[-1]):
+            raise ConfigError(
+                f"field 'inverter.i_ref_a': {self.i_ref_a:g} A must lie within the energy table "
+                f"[{self.table_current_a[0]:g}, {self.table_current_a[-1]:g}] A", source)
+
+    def reference_energies_j(self) -> tuple[float, float, float]:
+        """E_on, E_off, E_rr at the reference current ``i_ref_a`` (table 4.1, linear interpolation). [J]"""
+        import numpy as np
+
+        i = self.i_ref_a
+        return tuple(float(np.interp(i, self.table_current_a, e)) * 1e-3
+                     for e in (self.e_on_mj, self.e_off_mj, self.e_rr_mj))
+
+
+@dataclass(frozen=True)
+class Battery:
+    """Traction battery: ideal (thesis) or with internal resistance."""
+
+    name: str = spec("battery", "Name of the parameter set.")
+    usable_energy_kwh: float = spec(150.0, "Usable energy between soc_min and soc_max (range = this / kWh/km).", "kWh",
+                                    0.0, 10000.0, lo_open=True, source="thesis section 2.1")
+    soc_min: float = spec(0.1, "Lower end of the SoC window.", "-", 0.0, 1.0, source="thesis section 3.5.2")
+    soc_max: float = spec(0.9, "Upper end of the SoC window; no regeneration at or above it.", "-", 0.0, 1.0,
+                          source="thesis section 3.5.2")
+    soc_initial: float = spec(0.8, "SoC at the start of a cycle.", "-", 0.0, 1.0,
+                              source="assumption: mid-window start so the 90 % cut-off acts only on long descents")
+    model: str = spec("ideal", "'ideal' (thesis: battery power = electrical demand) or 'rint'.",
+                      choices=("ideal", "rint"))
+    ocv_v: float = spec(650.0, "Open-circuit voltage (rint model).", "V", 0.0, 2000.0, lo_open=True,
+                        source="assumption: rated voltage")
+    r_int_ohm: float = spec(0.05, "Internal resistance (rint model).", "Ω", 0.0, 10.0,
+                            source="assumption: typical 650 V, 150 kWh pack")
+    max_discharge_current_a: float = spec(1000.0, "Discharge current limit (rint model).", "A", 0.0, 1e5,
+                                          lo_open=True, source="assumption")
+    max_charge_current_a: float = spec(500.0, "Charge current limit (rint model).", "A", 0.0, 1e5, lo_open=True,
+                                       source="assumption")
+
+    def validate(self, source=None):
+        if not (self.soc_min < self.soc_max):
+            raise ConfigError(f"battery.soc_min {self.soc_min:g} must be below soc_max {self.soc_max:g}", source)
+
+    @property
+    def capacity_j(self):
+        """Nominal energy content, usable energy / SoC window. [J]"""
+        return self.usable_energy_kwh * 3.6e6 / (self.soc_max - self.soc_min)
+
+
+@dataclass(frozen=True)
+class Powertrain:
+    """Layout of the driveline: which motors, which ratios, which brake blending."""
+
+    layout: str = spec("single", "'single' (rear motor, one ratio), 'two-speed' (rear motor, two ratios) or "
+                       "'dual' (a motor on each axle).", choices=("single", "two-speed", "dual"))
+    motor: str = spec("elfa-200", "Rear (or only) motor parameter set.")
+    inverter: str = spec("skim600gd126dlm", "Rear (or only) inverter parameter set.")
+    front_motor: str = spec("elfa-160", "Front motor parameter set (dual layout).")
+    front_inverter: str = spec("skim304gd12t4d", "Front inverter parameter set (dual layout).")
+    gear_ratio: float = spec(7.21, "Rear reduction ratio (first gear for two-speed).", "-", 0.5, 50.0,
+                             source="thesis table 2.1")
+    gear_ratio_2: float = spec(5.5, "Second-gear ratio (two-speed).", "-", 0.5, 50.0, source="thesis table 6.1")
+    front_gear_ratio: float = spec(7.21, "Front reduction ratio (dual).", "-", 0.5, 50.0,
+                                   source="assumption: same as rear (thesis section 6.2)")
+    gearbox_efficiency: float = spec(0.96, "Driveline efficiency motor to wheel.", "-", 0.0, 1.0, lo_open=True,
+                                     source="assumption: public value (thesis gives 1 p.u.)")
+    shift_speed_kmh: float = spec(35.0, "Shift speed of the simple two-speed rule.", "km/h", 0.0, 200.0,
+                                  source="thesis table 6.1")
+    braking: str = spec("auto", "Brake blending: 'serial' (section 3.5.2), 'parallel' or 'dual' (section 6.2.2); "
+                        "'auto' = serial for one motor, dual for two.", choices=("auto", "serial", "parallel", "dual"))
+    parallel_regen_share: float = spec(0.5, "Regenerative share of the brake demand in parallel blending.", "-",
+                                       0.0, 1.0, source="assumption: equal split, thesis fig 3.6")
+    v_min_regen_kmh: float = spec(0.0, "No regeneration below this speed.", "km/h", 0.0, 100.0,
+                                  source="thesis table 5.1/5.7")
+    dual_extra_mass_kg: float = spec(250.0, "Mass added by the second motor and inverter.", "kg", 0.0, 5000.0,
+                                     source="thesis section 6.2.1")
+    front_share: float = spec(0.5, "Front share of the wheel torque for the fixed split (dual).", "-", 0.0, 1.0,
+                              source="thesis section 6.2 (equal split)")
+    decouple_idle_motor: bool = spec(True, "An unused motor is decoupled (no losses) rather than spinning.")
+    torque_scale: float = spec(1.0, "Motor torque scale s (sizing).", "-", 0.05, 20.0)
+
+    def validate(self, source=None):
+        if self.layout != "dual" and self.braking == "dual":
+            raise ConfigError("field 'powertrain.braking': 'dual' blending needs layout = 'dual'", source)
+        if self.layout == "dual" and self.braking == "serial":
+            raise ConfigError("field 'powertrain.braking': 'serial' blending (section 3.5.2) is defined for one "
+                              "driven axle; use 'dual' or 'parallel' with layout = 'dual'", source)
+
+    @property
+    def blending(self) -> str:
+        """The brake-blending strategy in force ('auto' resolved)."""
+        if self.braking == "auto":
+            return "dual" if self.layout == "dual" else "serial"
+        return self.braking
+
+    @property
+    def v_min_regen_mps(self) -> float:
+        """No regeneration below this speed. [m/s]"""
+        return self.v_min_regen_kmh / 3.6
+
+
+#: Problem sections that are parameter dataclasses, and their classes.
+SECTION_CLASSES = {"truck": Truck, "battery": Battery, "powertrain": Powertrain}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A problem instance: the truck, its powertrain and battery, the cycle(s), the study."""
+
+    name: str
+    cycles: tuple[str, ...]
+    cycle_weights: tuple[float, ...]
+    truck: Truck
+    battery: Battery
+    powertrain: Powertrain
+    motors: dict
+    inverters: dict
+    study: dict
+    source: str = ""
+    raw: dict = field(default_factory=dict)
+    base_dir: str = "."
+
+    @property
+    def rear_motor(self) -> Motor:
+        return self.motors[self.powertrain.motor]
+
+    @property
+    def rear_inverter(self) -> Inverter:
+        return self.inverters[self.powertrain.inverter]
+
+    @property
+    def front_motor(self) -> Motor:
+        return self.motors[self.powertrain.front_motor]
+
+    @property
+    def front_inverter(self) -> Inverter:
+        return self.inverters[self.powertrain.front_inverter]
+
+    def with_cycle(self, cycle: str) -> "Problem":
+        return dataclasses.replace(self, cycles=(cycle,), cycle_weights=(1.0,))
+
+    def replace(self, **sections) -> "Problem":
+        """Copy with some sections replaced (truck=..., powertrain=..., ...)."""
+        return dataclasses.replace(self, **sections)
+
+
+# --------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------
+
+_KIND_DIR = {"truck": Truck, "motor": Motor, "inverter": Inverter, "battery": Battery}
+
+
+def _read_toml(path: Path, label: str) -> dict:
+    if not path.exists():
+        raise ConfigError("file does not exist", label)
+    if path.is_dir():
+        raise ConfigError("is a directory, expected a TOML file", label)
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text (byte {exc.start})", label) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"invalid TOML: {exc}", label) from None
+
+
+def param_set_names(kind: str) -> list[str]:
+    """Names of the built-in parameter sets of one kind ('truck', 'motor', 'inverter', 'battery')."""
+    return sorted(p.stem.split(".", 1)[1] for p in PARAMS_DIR.glob(f"{kind}.*.toml"))
+
+
+def load_param_set(kind: str, name: str, source: str | None = None):
+    """Load a built-in parameter set (``optikit/data/params/<kind>.<name>.toml``) or a TOML path."""
+    cls = _KIND_DIR[kind]
+    path = PARAMS_DIR / f"{kind}.{name}.toml"
+    if not path.exists():
+        p = Path(name)
+        if p.suffix == ".toml" and p.exists():
+            path = p
+        else:
+            names = param_set_names(kind)
+            raise ConfigError(
+                f"unknown {kind} '{name}'{did_you_mean(name, names)}; built-in: {', '.join(names)}", source
+            )
+    data = _read_toml(path, str(path))
+    data.pop("sources", None)  # documentation table: the source of each value
+    data.setdefault("name", name)
+    return from_mapping(cls, data, str(path), section=kind)
+
+
+PROBLEM_KEYS = ("problem", "truck", "battery", "powertrain", "motors", "inverters", "study")
+
+
+def problem_from_dict(data: dict, source: str | None = None, base_dir: str = ".") -> Problem:
+    """Build a :class:`Problem` from a parsed TOML mapping.
+
+    Sections: ``[problem]`` (name, cycle or cycles, cycle_weights), ``[truck]``,
+    ``[battery]``, ``[powertrain]`` (each with optional ``base`` naming a
+    built-in set and any field override), ``[motors.<name>]`` and
+    ``[inverters.<name>]`` (overrides or new sets, with optional ``base``),
+    ``[study]`` (read by the study that runs).
+    """
+    if not isinstance(data, dict):
+        raise ConfigError("a problem file must be a TOML table", source)
+    for key in data:
+        if key not in PROBLEM_KEYS:
+            raise ConfigError(f"unknown section '[{key}]'{did_you_mean(key, PROBLEM_KEYS)}", source)
+    prob = data.get("problem", {})
+    if not isinstance(prob, dict):
+        raise ConfigError("section '[problem]' must be a table", source)
+    allowed = ("name", "cycle", "cycles", "cycle_weights", "description")
+    for key in prob:
+        if key not in allowed:
+            raise ConfigError(f"unknown key 'problem.{key}'{did_you_mean(key, allowed)}", source)
+    name = prob.get("name", Path(source).stem if source else "problem")
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"field 'problem.name': expected a non-empty string, got {name!r}", source)
+    if "cycle" in prob and "cycles" in prob:
+        raise ConfigError("give either 'problem.cycle' or 'problem.cycles', not both", source)
+    cycles = prob.get("cycles", [prob["cycle"]] if "cycle" in prob else ["carculator_truck40t_urban_delivery"])
+    if isinstance(cycles, str):
+        cycles = [cycles]
+    if not isinstance(cycles, list) or not cycles or not all(isinstance(c, str) and c for c in cycles):
+        raise ConfigError(f"field 'problem.cycles': expected a non-empty list of cycle names, got {cycles!r}", source)
+    weights = prob.get("cycle_weights", [1.0] * len(cycles))
+    if (not isinstance(weights, list) or len(weights) != len(cycles)
+            or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0 and math.isfinite(w)
+                       for w in weights) or sum(weights) <= 0):
+        raise ConfigError(
+            f"field 'problem.cycle_weights': expected {len(cycles)} non-negative numbers with a positive sum, "
+            f"got {weights!r}", source)
+
+    sections = {}
+    for key, cls in SECTION_CLASSES.items():
+        sec = dict(data.get(key, {})) if isinstance(data.get(key, {}), dict) else data.get(key)
+        if not isinstance(sec, dict):
+            raise ConfigError(f"section '[{key}]' must be a table", source)
+        base = None
+        if key in ("truck", "battery"):
+            base_name = sec.pop("base", "daf-cf-electric" if key == "truck" else "thesis-150kwh")
+            if not isinstance(base_name, str):
+                raise ConfigError(f"field '{key}.base': expected a parameter-set name, got {base_name!r}", source)
+            base = load_param_set(key, base_name, source)
+        sections[key] = from_mapping(cls, sec, source, base=base, section=key)
+
+    pt: Powertrain = sections["powertrain"]
+    motors, inverters = {}, {}
+    for kind, store, needed in (("motors", motors, {pt.motor, pt.front_motor}),
+                                ("inverters", inverters, {pt.inverter, pt.front_inverter})):
+        single = kind[:-1]
+        user = data.get(kind, {})
+        if not isinstance(user, dict):
+            raise ConfigError(f"section '[{kind}]' must be a table of named sets", source)
+        for set_name, sec in user.items():
+            if not isinstance(sec, dict):
+                raise ConfigError(f"section '[{kind}.{set_name}]' must be a table", source)
+            sec = dict(sec)
+            base_name = sec.pop("base", set_name if set_name in param_set_names(single) else None)
+            base = load_param_set(single, base_name, source) if base_name else None
+            sec.setdefault("name", set_name)
+            store[set_name] = from_mapping(_KIND_DIR[single], sec, source, base=base, section=f"{kind}.{set_name}")
+        for n in needed:
+            if n not in store:
+                store[n] = load_param_set(single, n, source)
+    study = data.get("study", {})
+    if not isinstance(study, dict):
+        raise ConfigError("section '[study]' must be a table", source)
+    return Problem(
+        name=name,
+        cycles=tuple(cycles),
+        cycle_weights=tuple(float(w) for w in weights),
+        truck=sections["truck"],
+        battery=sections["battery"],
+        powertrain=pt,
+        motors=motors,
+        inverters=inverters,
+        study=dict(study),
+        source=source or "",
+        raw=data,
+        base_dir=base_dir,
+    )
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Load and check a problem TOML file."""
+    p = Path(path)
+    data = _read_toml(p, str(path))
+    return problem_from_dict(data, str(path), base_dir=str(p.parent))
+
+
+def default_problem() -> Problem:
+    """The built-in default problem (the thesis truck on the default cycle)."""
+    return problem_from_dict({}, "<default>")

@@ -1,0 +1,592 @@
+"""VECTO distance-based mission profiles and their conversion to a time trace.
+
+File format (one header line, comma separated, UTF-8 with or without BOM)::
+
+    distance_m,target_speed_kmh,grade_pct,stop_s[,pto_cycle_flag]
+
+Row ``i`` holds from its ``distance_m`` to the next row's: the target speed
+[km/h] and the road gradient [%, 100·rise/run] of that stretch.  ``stop_s`` is
+a stop *at* the row's distance: the truck comes to rest there and stands for
+``stop_s`` seconds.  The last row's distance is the end of the profile.  The
+optional ``pto_cycle_flag`` (0/1) marks stops where VECTO runs its PTO cycle;
+it is informational and kept in ``Cycle.meta``.
+
+Driver rule of the conversion (:func:`profile_to_cycle`)
+--------------------------------------------------------
+* The truck starts at rest at the first row's distance and ends at rest at the
+  last row's distance.
+* A row with target 0 km/h, or with ``stop_s > 0``, is a **stop point**: the
+  truck is at 0 m/s there and stands ``stop_s`` seconds (possibly 0).  A target
+  of 0 km/h marks the stop, it is not a speed for the stretch after it: that
+  stretch is driven towards the next positive target of the profile (the
+  previous one if none follows).  This is how the VECTO 2015 profiles, whose
+  stop rows hold up to 727 m, can be driven at all.
+* **Accelerate** at ``min(a_max(v), a_traction(v, grade))``; ``a_max`` defaults
+  to :func:`driver_accel_limit_mps2` (1.0 m/s² up to 20 km/h, linearly down to
+  0.3 m/s² at 85 km/h, 0.3 m/s² beyond).
+* **Brake** at ``a_brake_mps2`` (default -0.8 m/s²) as late as possible so that
+  a lower target, or a stop, is reached exactly at its distance: the braking
+  envelope is ``v² = v_target² + 2·|a_brake|·(s_target − s)`` minimised over all
+  upcoming targets and stops.  Braking can always hold a target downhill.
+* **Traction limit**: where the traction envelope gives a negative acceleration
+  (a climb steeper than the truck can hold at its current speed) the truck
+  slows down at that (negative) acceleration, which settles on the speed it can
+  sustain on that grade, and speeds up again when the grade eases.  If it
+  cannot start from rest (at a stop, or at the start) — traction acceleration
+  at 0 m/s is <= 0 — or if the sustainable speed falls below
+  ``STALL_SPEED_MPS`` (1 km/h) while no stop is near, a :class:`CycleError`
+  names the distance and the grade.
+* Speeds are sampled every ``dt_s`` seconds from 0 s; the trace ends at the
+  first multiple of ``dt_s`` at or after the true end (the truck stands at the
+  end meanwhile).  The grade of each sample is looked up by *distance*: the
+  grade of the row whose stretch holds the truck's position at that time.
+
+Integration
+-----------
+The profile is put on a distance grid (every row distance, and sub-steps of at
+most ``substep_m``, default 1 m).  Speed squared is integrated over distance
+(``d(v²)/ds = 2·a``, Heun's method while accelerating under a speed-dependent
+limit, exact while cruising or braking), and time follows exactly for constant
+acceleration within a sub-step: ``Δt = 2·Δs/(v_k + v_k+1)``.  The result is a
+speed trace that is piecewise linear in time, sampled exactly at ``dt_s``.
+
+The integrator is written by hand rather than with ``scipy.integrate`` because
+the problem is a two-pass envelope (a backward braking envelope, vectorised as a
+reversed cumulative minimum, and a forward acceleration pass): wherever the
+truck can follow the envelope (cruising, braking — most of a long-haul profile)
+no integration is needed and the grid is filled vectorised; only the
+acceleration and traction-limited stretches are stepped, in a plain Python loop.
+Converting the 100 km long-haul profile (93 k rows) takes well under a second.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from optikit.data.cycle import GRADE_MAX, SPEED_MAX_MPS, Cycle, read_csv_table
+from optikit.errors import CycleError
+
+__all__ = [
+    "VECTO_COLUMNS",
+    "VectoProfile",
+    "read_vecto_profile",
+    "profile_to_cycle",
+    "read_vecto_csv",
+    "driver_accel_limit_mps2",
+    "A_BRAKE_DEFAULT_MPS2",
+    "STALL_SPEED_MPS",
+]
+
+#: Columns of a distance-based profile; the last one is optional.
+VECTO_COLUMNS = ("distance_m", "target_speed_kmh", "grade_pct", "stop_s", "pto_cycle_flag")
+_REQUIRED = VECTO_COLUMNS[:4]
+
+#: Default braking deceleration of the driver rule. [m/s²]
+A_BRAKE_DEFAULT_MPS2 = -0.8
+#: Below this speed a traction-limited truck (no stop ahead) counts as stalled. [m/s]
+STALL_SPEED_MPS = 1.0 / 3.6
+
+# Default driver acceleration limit: 1.0 m/s² up to 20 km/h, linear to 0.3 m/s²
+# at 85 km/h, 0.3 beyond (the issue's specification of the driver rule).
+_A_LOW_MPS2, _A_HIGH_MPS2 = 1.0, 0.3
+_V_LOW_MPS, _V_HIGH_MPS = 20.0 / 3.6, 85.0 / 3.6
+_A_SLOPE = (_A_HIGH_MPS2 - _A_LOW_MPS2) / (_V_HIGH_MPS - _V_LOW_MPS)
+
+
+def driver_accel_limit_mps2(speed_mps):
+    """Default driver acceleration limit ``a_max(v)``.
+
+    1.0 m/s² up to 20 km/h, falling linearly to 0.3 m/s² at 85 km/h, 0.3 m/s²
+    beyond.
+
+    Parameters
+    ----------
+    speed_mps : float or numpy.ndarray
+        Vehicle speed. [m/s]
+
+    Returns
+    -------
+    float or numpy.ndarray
+        Largest acceleration the driver asks for. [m/s²]
+    """
+    if np.ndim(speed_mps) == 0:
+        return _a_max_scalar(float(speed_mps))
+    return np.interp(np.asarray(speed_mps, dtype=float), [_V_LOW_MPS, _V_HIGH_MPS], [_A_LOW_MPS2, _A_HIGH_MPS2])
+
+
+def _a_max_scalar(v: float) -> float:
+    if v <= _V_LOW_MPS:
+        return _A_LOW_MPS2
+    if v >= _V_HIGH_MPS:
+        return _A_HIGH_MPS2
+    return _A_LOW_MPS2 + _A_SLOPE * (v - _V_LOW_MPS)
+
+
+@dataclass(frozen=True, eq=False)
+class VectoProfile:
+    """A checked distance-based mission profile (SI units).
+
+    Attributes
+    ----------
+    name
+        Short name (file stem).
+    distance_m
+        Row distances, strictly increasing; the last one is the end. [m]
+    target_speed_mps
+        Target speed of the stretch from each row to the next (0 = stop). [m/s]
+    grade
+        Gradient of each stretch, rise over run. [-]
+    stop_s
+        Standing time at each row's distance. [s]
+    pto_cycle_flag
+        PTO flag per row (zeros when the column is absent). [-]
+    source
+        The file it was read from.
+    """
+
+    name: str
+    distance_m: np.ndarray
+    target_speed_mps: np.ndarray
+    grade: np.ndarray
+    stop_s: np.ndarray
+    pto_cycle_flag: np.ndarray
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def length_m(self) -> float:
+        """Length from the first to the last row. [m]"""
+        return float(self.distance_m[-1] - self.distance_m[0])
+
+    @property
+    def is_stop(self) -> np.ndarray:
+        """Rows that are stop points (target 0 or a standing time). [-]"""
+        return (self.target_speed_mps == 0.0) | (self.stop_s > 0.0)
+
+    def effective_target_mps(self) -> np.ndarray:
+        """Speed cap of each stretch as the driver rule uses it.
+
+        The file's target, except that a 0 km/h (stop marker) row's stretch
+        takes the next positive target (the previous one if none follows).
+        [m/s]
+        """
+        v = self.target_speed_mps
+        pos = np.flatnonzero(v > 0)
+        if pos.size == 0:
+            raise CycleError("every target_speed_kmh is 0; the truck would never move", self.source or self.name)
+        nxt = np.searchsorted(pos, np.arange(v.size), side="left")
+        nxt = np.minimum(nxt, pos.size - 1)
+        return np.where(v > 0, v, v[pos[nxt]])
+
+    def time_at_target_s(self) -> float:
+        """Lower bound of the driving time: Σ length/target + Σ stop times. [s]
+
+        Stretches with target 0 are left out, as in PROVENANCE.md.
+        """
+        ds = np.diff(self.distance_m)
+        v = self.target_speed_mps[:-1]
+        moving = v > 0
+        return float(np.sum(ds[moving] / v[moving]) + np.sum(self.stop_s))
+
+
+def read_vecto_profile(path: str | Path, name: str | None = None) -> VectoProfile:
+    """Read and check a distance-based profile CSV.
+
+    Parameters
+    ----------
+    path
+        CSV with ``distance_m, target_speed_kmh, grade_pct, stop_s`` and
+        optionally ``pto_cycle_flag``.
+    name
+        Profile name; defaults to the file stem.
+
+    Returns
+    -------
+    VectoProfile
+
+    Raises
+    ------
+    CycleError
+        Naming the file, row and column: missing or unknown columns, fewer
+        than 2 rows, non-numbers or NaN/inf, distance not strictly increasing,
+        negative target speed or stop time, targets beyond 200 km/h, grades
+        beyond ±40 %, a PTO flag other than 0/1, or no positive target at all.
+    """
+    header, data, label = read_csv_table(path, VECTO_COLUMNS)
+    cols = {h: data[:, i] for i, h in enumerate(header)}
+    for c in _REQUIRED:
+        if c not in cols:
+            raise CycleError(f"missing column '{c}'; a distance-based profile needs {', '.join(_REQUIRED)}", label)
+    s = cols["distance_m"]
+    if s.size < 2:
+        raise CycleError(f"needs at least 2 data rows (the last one is the end), got {s.size}", label)
+    bad = np.flatnonzero(np.diff(s) <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise CycleError(
+            f"row {i + 3}, column 'distance_m': {s[i + 1]:g} m does not increase (previous {s[i]:g} m)", label
+        )
+    v_kmh = cols["target_speed_kmh"]
+    bad = np.flatnonzero(v_kmh < 0)
+    if bad.size:
+        i = int(bad[0])
+        raise CycleError(f"row {i + 2}, column 'target_speed_kmh': {v_kmh[i]:g} is negative; allowed 0 to 200", label)
+    bad = np.flatnonzero(v_kmh > SPEED_MAX_MPS * 3.6)
+    if bad.size:
+        i = int(bad[0])
+        raise CycleError(
+            f"row {i + 2}, column 'target_speed_kmh': {v_kmh[i]:g} exceeds the allowed {SPEED_MAX_MPS * 3.6:g}", label
+        )
+    stop = cols["stop_s"]
+    bad = np.flatnonzero(stop < 0)
+    if bad.size:
+        i = int(bad[0])
+        raise CycleError(f"row {i + 2}, column 'stop_s': {stop[i]:g} is negative; stop time must be >= 0 s", label)
+    g_pct = cols["grade_pct"]
+    bad = np.flatnonzero(np.abs(g_pct) > GRADE_MAX * 100.0)
+    if bad.size:
+        i = int(bad[0])
+        raise CycleError(
+            f"row {i + 2}, column 'grade_pct': {g_pct[i]:g} is outside the allowed ±{GRADE_MAX * 100:g} %", label
+        )
+    if "pto_cycle_flag" in cols:
+        pto = cols["pto_cycle_flag"]
+        bad = np.flatnonzero((pto != 0) & (pto != 1))
+        if bad.size:
+            i = int(bad[0])
+            raise CycleError(f"row {i + 2}, column 'pto_cycle_flag': {pto[i]:g} is not 0 or 1", label)
+    else:
+        pto = np.zeros_like(s)
+    if not np.any(v_kmh > 0):
+        raise CycleError("every target_speed_kmh is 0; the truck would never move", label)
+    return VectoProfile(
+        name=name or Path(path).stem,
+        distance_m=s.copy(),
+        target_speed_mps=v_kmh / 3.6,
+        grade=g_pct / 100.0,
+        stop_s=stop.copy(),
+        pto_cycle_flag=pto.copy(),
+        source=label,
+    )
+
+
+def _check_accel(values, what: str, where_m: np.ndarray, label: str) -> np.ndarray:
+    a = np.broadcast_to(np.asarray(values, dtype=float), where_m.shape)
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        i = int(bad[0])
+        raise CycleError(f"{what} returned {a[i]!r} at {where_m[i]:g} m; it must be a finite acceleration", label)
+    return a
+
+
+def profile_to_cycle(
+    profile: VectoProfile,
+    *,
+    dt_s: float = 1.0,
+    a_brake_mps2: float = A_BRAKE_DEFAULT_MPS2,
+    a_max_fn: Callable | None = None,
+    traction_accel_mps2: Callable | None = None,
+    name: str | None = None,
+    substep_m: float = 1.0,
+) -> Cycle:
+    """Drive a distance-based profile by the driver rule and return the time trace.
+
+    See the module docstring for the rule and the integrator.
+
+    Parameters
+    ----------
+    profile
+        The checked profile.
+    dt_s
+        Sampling step of the returned trace. [s]
+    a_brake_mps2
+        Braking deceleration, < 0. [m/s²]
+    a_max_fn
+        ``a_max(speed_mps) -> acceleration`` of the driver, accepting floats and
+        arrays; None = :func:`driver_accel_limit_mps2`. [m/s²]
+    traction_accel_mps2
+        ``f(speed_mps, grade) -> largest acceleration`` the truck's traction
+        envelope allows (negative where it cannot hold the speed), accepting
+        floats and arrays; None = no traction limit. [m/s²]
+    name
+        Name of the trace; defaults to the profile's.
+    substep_m
+        Largest distance sub-step of the integration. [m]
+
+    Returns
+    -------
+    Cycle
+        ``meta`` holds the profile's arrays (``profile_distance_m``,
+        ``profile_target_speed_mps``, ``profile_grade``, ``profile_stop_s``,
+        ``profile_pto_cycle_flag``, ``effective_target_speed_mps``), the rule's
+        parameters, the exact end time ``duration_exact_s`` and the
+        lower bound ``time_at_target_s``.
+
+    Raises
+    ------
+    CycleError
+        Bad parameters, or a truck that cannot start or stalls on a climb
+        (naming the distance and the grade).
+    """
+    label = profile.source or profile.name
+    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+        raise CycleError(f"dt_s must be a finite number > 0 s, got {dt_s!r}", label)
+    if not (isinstance(a_brake_mps2, (int, float)) and math.isfinite(a_brake_mps2) and a_brake_mps2 < 0):
+        raise CycleError(f"a_brake_mps2 must be a finite number < 0 m/s², got {a_brake_mps2!r}", label)
+    if not (isinstance(substep_m, (int, float)) and math.isfinite(substep_m) and substep_m > 0):
+        raise CycleError(f"substep_m must be a finite number > 0 m, got {substep_m!r}", label)
+    b = -float(a_brake_mps2)
+
+    s_row = profile.distance_m
+    n = s_row.size
+    cap = profile.effective_target_mps()  # per row (stretch)
+    stop_row = profile.is_stop.copy()
+    stop_row[-1] = True  # the truck ends at rest
+    grade_row = profile.grade
+
+    # --- node constraints and the backward braking envelope (squared speed) --
+    c2 = cap**2
+    node_c2 = c2.copy()
+    node_c2[1:] = np.minimum(c2[1:], c2[:-1])
+    node_c2[-1] = 0.0
+    node_c2[stop_row] = 0.0
+    # W_j = min_{k>=j} (C_k + 2b (s_k - s_j)): a reversed cumulative minimum.
+    key = node_c2 + 2.0 * b * s_row
+    node_w2 = np.minimum.accumulate(key[::-1])[::-1] - 2.0 * b * s_row
+    node_w2 = np.maximum(node_w2, 0.0)
+    node_w2[stop_row] = 0.0
+
+    # --- distance grid ---------------------------------------------------------
+    seg_len = np.diff(s_row)
+    n_sub = np.maximum(1, np.ceil(seg_len / substep_m - 1e-9).astype(np.int64))
+    seg_of = np.repeat(np.arange(n - 1), n_sub)  # segment of each grid step
+    first = np.concatenate(([0], np.cumsum(n_sub)))  # grid index of each row
+    frac = (np.arange(seg_of.size) - first[seg_of]) / n_sub[seg_of]
+    s_grid = np.concatenate((s_row[seg_of] + frac * seg_len[seg_of], [s_row[-1]]))
+    s_grid[first] = s_row  # row distances exactly
+    n_grid = s_grid.size
+    ds = np.diff(s_grid)
+    g_step = grade_row[seg_of]
+    env2 = np.empty(n_grid)
+    env2[:-1] = np.minimum(c2[seg_of], node_w2[seg_of + 1] + 2.0 * b * (s_row[seg_of + 1] - s_grid[:-1]))
+    env2[first] = node_w2
+    env2 = np.maximum(env2, 0.0)
+
+    # --- acceleration available (vectorised along the envelope) -----------------
+    use_default = a_max_fn is None
+    a_max_vec = driver_accel_limit_mps2 if use_default else a_max_fn
+    env = np.sqrt(env2)
+
+    def a_avail_vec(v, g, where):
+        a = _check_accel(a_max_vec(v), "a_max_fn", where, label)
+        if traction_accel_mps2 is not None:
+            a = np.minimum(a, _check_accel(traction_accel_mps2(v, g), "traction_accel_mps2", where, label))
+        return a
+
+    a_k = a_avail_vec(env[:-1], g_step, s_grid[:-1])
+    a_k1 = a_avail_vec(env[1:], g_step, s_grid[:-1])
+    feasible = env2[1:] - env2[:-1] <= (a_k + a_k1) * ds + 1e-12
+    infeasible = np.flatnonzero(~feasible)
+
+    # The truck must be able to start at every stop it stands at (and the start).
+    start_rows = np.flatnonzero(stop_row[:-1])
+    if start_rows.size == 0 or start_rows[0] != 0:
+        start_rows = np.concatenate(([0], start_rows))
+    a0 = a_avail_vec(np.zeros(start_rows.size), grade_row[start_rows], s_row[start_rows])
+    bad = np.flatnonzero(a0 <= 0)
+    if bad.size:
+        r = int(start_rows[bad[0]])
+        raise CycleError(
+            f"the truck cannot start at {s_row[r]:g} m (row {r + 2}) on grade {grade_row[r] * 100:g} %: "
+            f"traction allows {a0[bad[0]]:.3g} m/s² at standstill, must be > 0",
+            label,
+        )
+
+    # --- scalar acceleration for the stepped stretches ---------------------------
+    tr = traction_accel_mps2
+    if use_default and tr is None:
+
+        def a_scalar(v, g):
+            return _a_max_scalar(v)
+    elif use_default:
+
+        def a_scalar(v, g):
+            return min(_a_max_scalar(v), float(tr(v, g)))
+    elif tr is None:
+
+        def a_scalar(v, g):
+            return float(a_max_fn(v))
+    else:
+
+        def a_scalar(v, g):
+            return min(float(a_max_fn(v)), float(tr(v, g)))
+
+    # --- forward pass -----------------------------------------------------------
+    w = np.empty(n_grid)
+    w[0] = 0.0
+    k = 0
+    stall2 = STALL_SPEED_MPS**2
+    pos_inf = infeasible.size
+    while k < n_grid - 1:
+        if w[k] >= env2[k]:
+            # On the envelope: follow it up to the next point it cannot follow.
+            p = int(np.searchsorted(infeasible, k))
+            if p == pos_inf:
+                w[k:] = env2[k:]
+                break
+            j = int(infeasible[p])
+            w[k : j + 1] = env2[k : j + 1]
+            k = j
+        # Off the envelope: step until it is reached again.
+        while k < n_grid - 1:
+            wk = w[k]
+            g = g_step[k]
+            h = ds[k]
+            vk = math.sqrt(wk)
+            a0s = a_scalar(vk, g)
+            if wk == 0.0 and a0s <= 0.0:
+                raise CycleError(
+                    f"the truck stalls at {s_grid[k]:.0f} m on grade {g * 100:g} %: "
+                    f"traction allows {a0s:.3g} m/s² at standstill",
+                    label,
+                )
+            wp = wk + 2.0 * a0s * h
+            if wp < 0.0:
+                wp = 0.0
+            a1s = a_scalar(math.sqrt(wp), g)
+            wn = wk + (a0s + a1s) * h
+            k += 1
+            if wn >= env2[k]:
+                w[k] = env2[k]
+                break
+            if wn < stall2 and a0s < 0.0 and env2[k] >= stall2:
+                raise CycleError(
+                    f"the truck stalls at {s_grid[k]:.0f} m on grade {g * 100:g} %: "
+                    f"its traction cannot hold {STALL_SPEED_MPS * 3.6:g} km/h there",
+                    label,
+                )
+            w[k] = wn if wn > 0.0 else 0.0
+    v = np.sqrt(w)
+
+    # --- time along the grid, stops inserted ------------------------------------
+    vsum = v[:-1] + v[1:]
+    bad = np.flatnonzero(vsum <= 0)
+    if bad.size:  # pragma: no cover - excluded by the start/stall checks above
+        i = int(bad[0])
+        raise CycleError(f"the truck does not move at {s_grid[i]:g} m", label)
+    dt_step = 2.0 * ds / vsum
+    stand = np.zeros(n_grid)
+    stand[first[stop_row]] = profile.stop_s[stop_row]
+    t_arr = np.concatenate(([0.0], np.cumsum(stand[:-1] + dt_step)))
+    t_end = float(t_arr[-1] + stand[-1])
+    has_stand = stand > 0
+    reps = np.where(has_stand, 2, 1)
+    idx = np.repeat(np.arange(n_grid), reps)
+    pt_t = t_arr[idx].copy()
+    second = np.concatenate(([False], idx[1:] == idx[:-1]))
+    pt_t[second] += stand[idx[second]]
+    pt_s = s_grid[idx]
+    pt_v = v[idx]
+    if pt_t.size < 2 or pt_t[-1] <= pt_t[0]:  # pragma: no cover - a profile always takes time
+        raise CycleError("the converted trace has no duration", label)
+
+    # --- sample at dt_s (exact: piecewise constant acceleration) --------------
+    n_out = int(math.ceil(t_end / dt_s - 1e-9))
+    t_out = np.arange(n_out + 1) * dt_s
+    m = pt_t.size
+    j = np.clip(np.searchsorted(pt_t, t_out, side="right") - 1, 0, m - 2)
+    span = pt_t[j + 1] - pt_t[j]
+    tau = np.clip(t_out - pt_t[j], 0.0, span)
+    acc = np.where(span > 0, (pt_v[j + 1] - pt_v[j]) / np.where(span > 0, span, 1.0), 0.0)
+    v_out = np.maximum(pt_v[j] + acc * tau, 0.0)
+    s_out = np.minimum(pt_s[j] + pt_v[j] * tau + 0.5 * acc * tau**2, pt_s[j + 1])
+    row = np.clip(np.searchsorted(s_row, s_out, side="right") - 1, 0, n - 1)
+    g_out = grade_row[row]
+
+    meta = {
+        "kind": "distance",
+        "profile_distance_m": s_row,
+        "profile_target_speed_mps": profile.target_speed_mps,
+        "profile_grade": grade_row,
+        "profile_stop_s": profile.stop_s,
+        "profile_pto_cycle_flag": profile.pto_cycle_flag,
+        "effective_target_speed_mps": cap,
+        "distance_at_sample_m": s_out,
+        "dt_s": float(dt_s),
+        "a_brake_mps2": float(a_brake_mps2),
+        "a_max_rule": (
+            "default: 1.0 m/s² up to 20 km/h, linear to 0.3 m/s² at 85 km/h, 0.3 beyond"
+            if use_default
+            else f"custom: {getattr(a_max_fn, '__name__', repr(a_max_fn))}"
+        ),
+        "traction_limited": traction_accel_mps2 is not None,
+        "substep_m": float(substep_m),
+        "duration_exact_s": t_end,
+        "time_at_target_s": profile.time_at_target_s(),
+        "length_m": profile.length_m,
+    }
+    return Cycle(
+        name=name or profile.name,
+        time_s=t_out,
+        speed_mps=v_out,
+        grade=g_out,
+        source=profile.source,
+        meta=meta,
+    )
+
+
+def read_vecto_csv(
+    path: str | Path,
+    *,
+    dt_s: float = 1.0,
+    a_brake_mps2: float = A_BRAKE_DEFAULT_MPS2,
+    a_max_fn: Callable | None = None,
+    traction_accel_mps2: Callable | None = None,
+    name: str | None = None,
+) -> Cycle:
+    """Read a VECTO distance-based profile and convert it to a time trace.
+
+    :func:`read_vecto_profile` followed by :func:`profile_to_cycle`; see the
+    module docstring for the driver rule.
+
+    Parameters
+    ----------
+    path
+        Profile CSV (``distance_m, target_speed_kmh, grade_pct, stop_s``
+        [, ``pto_cycle_flag``]).
+    dt_s
+        Sampling step of the trace. [s]
+    a_brake_mps2
+        Braking deceleration, < 0. [m/s²]
+    a_max_fn
+        Driver acceleration limit ``a_max(speed_mps)``; None = the default
+        :func:`driver_accel_limit_mps2`. [m/s²]
+    traction_accel_mps2
+        ``f(speed_mps, grade) -> largest acceleration`` of the truck; None = no
+        traction limit. [m/s²]
+    name
+        Cycle name; defaults to the file stem.
+
+    Returns
+    -------
+    Cycle
+
+    Raises
+    ------
+    CycleError
+        Malformed file (row and column named), bad parameters, or a truck that
+        cannot start or stalls (distance and grade named).
+    """
+    profile = read_vecto_profile(path, name=name)
+    return profile_to_cycle(
+        profile,
+        dt_s=dt_s,
+        a_brake_mps2=a_brake_mps2,
+        a_max_fn=a_max_fn,
+        traction_accel_mps2=traction_accel_mps2,
+    )

@@ -1,0 +1,1 @@
+"""Forward-facing validation simulator."""

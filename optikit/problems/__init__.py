@@ -1,0 +1,1 @@
+"""Optimisation problems built on the backward model."""

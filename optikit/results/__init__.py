@@ -1,0 +1,1 @@
+"""Result containers, the run store and plots."""
