@@ -280,7 +280,7 @@ def _check_accel(values, what: str, where_m: np.ndarray, label: str) -> np.ndarr
     bad = np.flatnonzero(~np.isfinite(a))
     if bad.size:
         i = int(bad[0])
-        raise CycleError(f"{what} returned {a[i]!r} at {where_m[i]:g} m; it must be a finite acceleration", label)
+        raise CycleError(f"{what} returned {float(a[i])} at {where_m[i]:g} m; it must be a finite acceleration", label)
     return a
 
 
@@ -409,22 +409,16 @@ def profile_to_cycle(
 
     # --- scalar acceleration for the stepped stretches ---------------------------
     tr = traction_accel_mps2
-    if use_default and tr is None:
 
-        def a_scalar(v, g):
-            return _a_max_scalar(v)
-    elif use_default:
-
-        def a_scalar(v, g):
-            return min(_a_max_scalar(v), float(tr(v, g)))
-    elif tr is None:
-
-        def a_scalar(v, g):
-            return float(a_max_fn(v))
-    else:
-
-        def a_scalar(v, g):
-            return min(float(a_max_fn(v)), float(tr(v, g)))
+    def a_scalar(v: float, g: float) -> float:
+        a = _a_max_scalar(v) if use_default else float(a_max_fn(v))
+        if tr is not None:
+            a_tr = float(tr(v, g))
+            if a_tr < a or not math.isfinite(a_tr):
+                a = a_tr
+        if not math.isfinite(a):
+            raise CycleError(f"acceleration limit is {a} at {v:g} m/s on grade {g * 100:g} %; it must be finite", label)
+        return a
 
     # --- forward pass -----------------------------------------------------------
     w = np.empty(n_grid)

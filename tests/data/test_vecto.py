@@ -171,7 +171,11 @@ def test_stalls_on_climb_it_cannot_hold_names_distance_and_grade(tmp_path):
     with pytest.raises(CycleError, match=r"stalls at \d+ m on grade 6 %") as exc:
         read_vecto_csv(p, traction_accel_mps2=lambda v, g: 0.3 - G * np.asarray(g) + 0 * np.asarray(v))
     s_stall = float(str(exc.value).split("stalls at ")[1].split(" m")[0])
-    assert 1000 < s_stall < 1400  # 13.2 m/s from 1000 m decelerating at 0.29 m/s²: ~300 m
+    # At 0.3 m/s² it reaches 60 km/h after 463 m on the flat; on the climb it decelerates at
+    # 0.3 - 9.81·0.06 = -0.2886 m/s² until the stall speed of 1 km/h:
+    a = 0.3 - G * 0.06
+    s_hand = 1000.0 + ((60 / 3.6) ** 2 - (1 / 3.6) ** 2) / (2 * -a)  # 1481.1 m
+    assert s_stall == pytest.approx(s_hand, abs=3.0)
 
 
 def test_custom_a_max_and_brake(tmp_path):
@@ -256,16 +260,20 @@ PROVENANCE_VECTO = {
 }
 
 
-def check_trace(c, a_brake=-0.8, a_max=driver_accel_limit_mps2, tol=1e-9):
-    """Speed never above the (effective) target at the truck's position; accelerations within limits."""
+def check_trace(c, a_brake=-0.8, a_max=driver_accel_limit_mps2, tol=1e-9, tol_accel=1e-3):
+    """Speed never above the (effective) target at the truck's position; accelerations within limits.
+
+    ``tol_accel``: a sample interval can start inside an integration sub-step that
+    began at a lower speed (higher a_max); with 1 m sub-steps the excess is < 3e-4 m/s².
+    """
     s = c.meta["distance_at_sample_m"]
     rows = np.clip(np.searchsorted(c.meta["profile_distance_m"], s, side="right") - 1, 0, None)
     cap = c.meta["effective_target_speed_mps"][rows]
     assert np.all(c.speed_mps <= cap + tol)
     dv = np.diff(c.speed_mps) / np.diff(c.time_s)
     v_low = np.minimum(c.speed_mps[1:], c.speed_mps[:-1])
-    assert np.all(dv <= a_max(v_low) + tol)
-    assert np.all(dv >= a_brake - tol)
+    assert np.all(dv <= a_max(v_low) + tol_accel)
+    assert np.all(dv >= a_brake - tol_accel)
     np.testing.assert_allclose(c.grade, c.meta["profile_grade"][rows], atol=0)
 
 
