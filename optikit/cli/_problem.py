@@ -1,0 +1,23 @@
+"""Loading a problem for a CLI command: a path, or the built-in default."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from optikit.config import default_problem, load_problem
+
+
+def add_problem_argument(parser, optional: bool = False) -> None:
+    help_ = "problem TOML file (see problems/)"
+    if optional:
+        parser.add_argument("problem", nargs="?", default=None, help=help_ + "; default: the built-in baseline")
+    else:
+        parser.add_argument("problem", help=help_)
+
+
+def load(args):
+    """The problem named on the command line (or the built-in default)."""
+    path = getattr(args, "problem", None)
+    if path is None:
+        return default_problem(), None
+    return load_problem(path), str(Path(path))
