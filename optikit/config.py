@@ -536,7 +536,7 @@ def problem_from_dict(data: dict, source: str | None = None, base_dir: str = "."
         raise ConfigError(f"field 'problem.name': expected a non-empty string, got {name!r}", source)
     if "cycle" in prob and "cycles" in prob:
         raise ConfigError("give either 'problem.cycle' or 'problem.cycles', not both", source)
-    cycles = prob.get("cycles", [prob["cycle"]] if "cycle" in prob else ["carculator_truck40t_urban_delivery"])
+    cycles = prob.get("cycles", [prob["cycle"]] if "cycle" in prob else ["vecto2015_urban_delivery"])
     if isinstance(cycles, str):
         cycles = [cycles]
     if not isinstance(cycles, list) or not cycles or not all(isinstance(c, str) and c for c in cycles):

@@ -13,12 +13,20 @@ from optikit.errors import InfeasibleCycleError
 __all__ = ["load_problem_cycle", "simulate", "traction_accel_limit_fn", "controls_for"]
 
 
-def traction_accel_limit_fn(problem: Problem):
+#: Share of the envelope force the VECTO driver rule keeps in reserve, so that the
+#: 1 Hz trace it produces stays inside the envelope after the backward model's
+#: step averaging (mean speed and grade of each step; the power-limited envelope
+#: is convex in speed).  Measured: with no reserve, 2-8 % of the accelerating
+#: steps of the converted VECTO profiles overshoot the envelope by a few N·m.
+TRACTION_RESERVE = 0.05
+
+
+def traction_accel_limit_fn(problem: Problem, reserve: float = TRACTION_RESERVE):
     """Largest acceleration the truck's traction envelope allows, as ``f(speed_mps, grade)``. [m/s²]
 
     Uses the motor envelope (rear and, for the dual layout, front) through the
-    first-gear transmission, less the road load; used by the VECTO
-    distance-to-time driver rule.
+    first-gear transmission, less ``reserve`` of it, less the road load; used by
+    the VECTO distance-to-time driver rule.
     """
     model = BackwardModel(problem)
     truck = problem.truck
@@ -34,7 +42,7 @@ def traction_accel_limit_fn(problem: Problem):
         f = 0.0
         for m, gr in axles:
             w = transmission.motor_speed_rad_s(v, gr, r_w)
-            f = f + np.asarray(motor_c.max_torque_nm(m, w)) * gr * eta / r_w
+            f = f + (1.0 - reserve) * np.asarray(motor_c.max_torque_nm(m, w)) * gr * eta / r_w
         f_road = vehicle.road_load_force_n(truck, v, np.asarray(grade, dtype=float), mass)
         return (f - f_road) / (truck.rotating_mass_factor * mass)
 
