@@ -9,6 +9,28 @@ gear, and a shift time during which traction is interrupted.
 Split map (two motors): the front share of the demanded wheel torque and the
 mode (0 = both motors, 1 = front only, 2 = rear only) tabulated over demanded
 wheel force and vehicle speed.
+
+Each map is evaluated in two ways that share one set of formulas:
+
+* numerically (``thresholds``, ``lookup``, ``gear_sequence``) for the backward
+  model, which takes its controls from the cycle;
+* as expressions (``thresholds_expr``, ``lookup_expr``, :func:`shift_decision`)
+  that accept floats, numpy arrays and CasADi symbols, for the forward
+  simulator's compiled step.  The table values may themselves be symbols
+  (``parameter_vector`` gives them as one vector), so one compiled step serves
+  every map of the same shape.
+
+Piecewise-linear interpolation is written as a sum of hat functions
+(:func:`pwl_weights`), held at the end values outside the breakpoints, as
+``numpy.interp`` does; the nearest-breakpoint rule of the split map's mode uses
+cell indicators with boundaries half-way between breakpoints (ties go to the
+lower breakpoint, as ``argmin``).
+
+Maps can be read from TOML (:func:`load_controllers`): a ``[shift_map]`` table
+with ``accel_breakpoints_mps2``, ``upshift_speed_kmh``, ``downshift_speed_kmh``,
+``min_time_in_gear_s``, ``shift_time_s`` and a ``[split_map]`` table with
+``force_breakpoints_n``, ``speed_breakpoints_kmh``, ``front_share``, ``mode``
+(the keys of their ``to_dict``).
 """
 
 from __future__ import annotations
@@ -18,15 +40,84 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from optikit.errors import ConfigError
+from optikit.errors import ConfigError, did_you_mean
+from optikit.nonsmooth import clip, fabs, where_positive
 
-__all__ = ["ShiftMap", "SplitMap", "MODE_BOTH", "MODE_FRONT", "MODE_REAR"]
+__all__ = ["ShiftMap", "SplitMap", "MODE_BOTH", "MODE_FRONT", "MODE_REAR", "pwl_weights", "pwl_interp",
+           "shift_decision", "load_controllers"]
 
 MODE_BOTH, MODE_FRONT, MODE_REAR = 0, 1, 2
 
 
 def _as_tuple(x) -> tuple[float, ...]:
     return tuple(float(v) for v in np.atleast_1d(np.asarray(x, dtype=float)))
+
+
+def pwl_weights(x, breakpoints) -> list:
+    """Hat-function weights of piecewise-linear interpolation at ``x``.
+
+    ``sum(w[i] * y[i])`` is the linear interpolation of the values ``y`` at the
+    increasing ``breakpoints``, held at the end values outside them (as
+    ``numpy.interp``).  With ``t_i = clip((x - b_i) / (b_{i+1} - b_i), 0, 1)``:
+    ``w_0 = 1 - t_0``, ``w_i = t_{i-1} - t_i``, ``w_{n-1} = t_{n-2}``.
+
+    Parameters
+    ----------
+    x
+        Where to interpolate (float, numpy array or CasADi symbol).
+    breakpoints
+        Sequence of increasing breakpoints (numbers or CasADi symbols).
+
+    Returns
+    -------
+    list of weights, one per breakpoint, summing to 1. [-]
+    """
+    b = list(breakpoints)
+    if len(b) == 1:
+        return [0.0 * x + 1.0]
+    t = [clip((x - b[i]) / (b[i + 1] - b[i]), 0.0, 1.0) for i in range(len(b) - 1)]
+    return [1.0 - t[0]] + [t[i - 1] - t[i] for i in range(1, len(b) - 1)] + [t[-1]]
+
+
+def pwl_interp(x, breakpoints, values):
+    """Piecewise-linear interpolation held at the ends (floats, arrays or CasADi symbols)."""
+    return sum(w * y for w, y in zip(pwl_weights(x, breakpoints), values))
+
+
+def _nearest_indicators(x, breakpoints) -> list:
+    """1 for the breakpoint nearest to ``x`` (ties to the lower one), else 0, for each breakpoint."""
+    b = list(breakpoints)
+    if len(b) == 1:
+        return [0.0 * x + 1.0]
+    mids = [0.5 * (b[i] + b[i + 1]) for i in range(len(b) - 1)]
+    above = [where_positive(x - m, 1.0, 0.0) for m in mids]  # x > mid_i
+    return [1.0 - above[0]] + [above[i - 1] - above[i] for i in range(1, len(b) - 1)] + [above[-1]]
+
+
+def _is(value, target):
+    """1 where ``value`` equals the integer code ``target`` (codes are whole numbers), else 0."""
+    return where_positive(0.5 - fabs(value - target), 1.0, 0.0)
+
+
+def shift_decision(gear, time_in_gear_s, speed_mps, upshift_mps, downshift_mps, min_time_in_gear_s):
+    """The shift rule: the gear for this step (floats, arrays or CasADi symbols).
+
+    First gear (0) shifts up when ``speed > upshift``, second gear (1) shifts
+    down when ``speed < downshift``, and neither before ``min_time_in_gear_s``
+    in the current gear.
+
+    The gear is discrete, so the comparisons are exact under any smoothing
+    (they are written as plain comparisons, which floats, numpy arrays and
+    CasADi symbols all support, rather than through :mod:`optikit.nonsmooth`).
+
+    Returns
+    -------
+    (gear, shifted) with ``shifted`` 1 when the gear changed. [-]
+    """
+    can = time_in_gear_s >= min_time_in_gear_s
+    up = can * (1.0 - gear) * (speed_mps > upshift_mps)
+    down = can * gear * (speed_mps < downshift_mps)
+    return gear + up - down, up + down
 
 
 @dataclass(frozen=True)
@@ -90,28 +181,75 @@ class ShiftMap:
         dn = np.interp(a, self.accel_breakpoints_mps2, self.downshift_speed_mps)
         return up, dn
 
+    @property
+    def n_breakpoints(self) -> int:
+        """Number of acceleration breakpoints (the map's shape)."""
+        return len(self.accel_breakpoints_mps2)
+
+    def parameter_vector(self) -> np.ndarray:
+        """The map as one vector: breakpoints, upshift, downshift speeds, min time in gear, shift time.
+
+        See :meth:`unpack` for the layout; SI units (m/s², m/s, s).
+        """
+        return np.array([*self.accel_breakpoints_mps2, *self.upshift_speed_mps, *self.downshift_speed_mps,
+                         self.min_time_in_gear_s, self.shift_time_s])
+
+    @staticmethod
+    def unpack(vec, n_breakpoints: int) -> dict:
+        """Split a :meth:`parameter_vector` (numbers or a CasADi vector) into its fields."""
+        n = n_breakpoints
+        return {"accel": [vec[i] for i in range(n)], "up": [vec[n + i] for i in range(n)],
+                "down": [vec[2 * n + i] for i in range(n)], "min_time_in_gear_s": vec[3 * n],
+                "shift_time_s": vec[3 * n + 1]}
+
+    def thresholds_expr(self, accel_mps2, vec=None):
+        """(upshift, downshift) speeds as expressions of the demanded acceleration. [m/s]
+
+        Parameters
+        ----------
+        accel_mps2
+            Demanded acceleration (float, array or CasADi symbol). [m/s²]
+        vec
+            The map's :meth:`parameter_vector`, possibly symbolic; default this map's values.
+        """
+        f = self.unpack(self.parameter_vector() if vec is None else vec, self.n_breakpoints)
+        return pwl_interp(accel_mps2, f["accel"], f["up"]), pwl_interp(accel_mps2, f["accel"], f["down"])
+
     def gear_sequence(self, speed_mps, accel_mps2, dt_s, gear0: int = 0) -> np.ndarray:
         """Gear at each step of a backward cycle when the map drives the gearbox.
 
         The gear of step ``k`` is decided from the speed and demanded
-        acceleration of that step, with hysteresis and the minimum time in
-        gear.  A sequential rule: written as a loop over steps because each
-        decision depends on the previous gear (numpy has no scan).
+        acceleration of that step by :func:`shift_decision` (hysteresis and the
+        minimum time in gear), the rule the forward simulator runs too.  A
+        sequential rule: written as a loop over steps because each decision
+        depends on the previous gear (numpy has no scan).
         """
         v = np.asarray(speed_mps, dtype=float)
         up, dn = self.thresholds(accel_mps2)
+        up, dn = np.broadcast_to(up, v.shape), np.broadcast_to(dn, v.shape)
         dt = np.broadcast_to(np.asarray(dt_s, dtype=float), v.shape)
         gears = np.empty(v.size, dtype=np.int8)
-        g, t_in = int(gear0), math.inf
+        g, t_in = float(gear0), math.inf
+        t_min = self.min_time_in_gear_s
         for k in range(v.size):
-            if t_in >= self.min_time_in_gear_s:
-                if g == 0 and v[k] > up[k]:
-                    g, t_in = 1, 0.0
-                elif g == 1 and v[k] < dn[k]:
-                    g, t_in = 0, 0.0
-            gears[k] = g
+            g_new, shifted = shift_decision(g, t_in, float(v[k]), float(up[k]), float(dn[k]), t_min)
+            g = float(g_new)
+            t_in = 0.0 if float(shifted) > 0.5 else t_in
+            gears[k] = int(round(g))
             t_in += dt[k]
         return gears
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str | None = None) -> "ShiftMap":
+        """Build from the keys of :meth:`to_dict` (speeds in km/h), checking every key and value."""
+        return cls(**_read_fields(data, source, "shift_map", {
+            "name": ("name", str, None),
+            "accel_breakpoints_mps2": ("accel_breakpoints_mps2", list, None),
+            "upshift_speed_kmh": ("upshift_speed_mps", list, 1 / 3.6),
+            "downshift_speed_kmh": ("downshift_speed_mps", list, 1 / 3.6),
+            "min_time_in_gear_s": ("min_time_in_gear_s", float, None),
+            "shift_time_s": ("shift_time_s", float, None),
+        }))
 
     def to_dict(self) -> dict:
         return {
@@ -204,6 +342,67 @@ class SplitMap:
         rear_on = (mode != MODE_FRONT).astype(float)
         return share, front_on, rear_on
 
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(number of force breakpoints, number of speed breakpoints)."""
+        return len(self.force_breakpoints_n), len(self.speed_breakpoints_mps)
+
+    def parameter_vector(self) -> np.ndarray:
+        """The map as one vector: force and speed breakpoints, shares and modes (row-major).
+
+        See :meth:`unpack`; SI units (N, m/s).
+        """
+        return np.array([*self.force_breakpoints_n, *self.speed_breakpoints_mps,
+                         *np.asarray(self.front_share, dtype=float).ravel(),
+                         *np.asarray(self.mode, dtype=float).ravel()])
+
+    @staticmethod
+    def unpack(vec, shape: tuple[int, int]) -> dict:
+        """Split a :meth:`parameter_vector` (numbers or a CasADi vector) into its fields."""
+        nf, nv = shape
+        o = nf + nv
+        return {"force": [vec[i] for i in range(nf)], "speed": [vec[nf + j] for j in range(nv)],
+                "share": [[vec[o + i * nv + j] for j in range(nv)] for i in range(nf)],
+                "mode": [[vec[o + nf * nv + i * nv + j] for j in range(nv)] for i in range(nf)]}
+
+    def lookup_expr(self, force_n, speed_mps, vec=None):
+        """(front_share, front_on, rear_on) as expressions; the same rule as :meth:`lookup`.
+
+        Parameters
+        ----------
+        force_n
+            Demanded wheel force (float, array or CasADi symbol). [N]
+        speed_mps
+            Vehicle speed. [m/s]
+        vec
+            The map's :meth:`parameter_vector`, possibly symbolic; default this map's values.
+        """
+        f = self.unpack(self.parameter_vector() if vec is None else vec, self.shape)
+        wf, wv = pwl_weights(force_n, f["force"]), pwl_weights(speed_mps, f["speed"])
+        nf_, nv_ = _nearest_indicators(force_n, f["force"]), _nearest_indicators(speed_mps, f["speed"])
+        share = 0.0 * force_n
+        is_front = 0.0 * force_n
+        is_rear = 0.0 * force_n
+        for i in range(len(wf)):
+            for j in range(len(wv)):
+                share = share + wf[i] * wv[j] * f["share"][i][j]
+                cell = nf_[i] * nv_[j]
+                is_front = is_front + cell * _is(f["mode"][i][j], MODE_FRONT)
+                is_rear = is_rear + cell * _is(f["mode"][i][j], MODE_REAR)
+        share = is_front + (1.0 - is_front - is_rear) * share  # front only: 1, rear only: 0
+        return share, 1.0 - is_rear, 1.0 - is_front
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str | None = None) -> "SplitMap":
+        """Build from the keys of :meth:`to_dict` (speeds in km/h), checking every key and value."""
+        return cls(**_read_fields(data, source, "split_map", {
+            "name": ("name", str, None),
+            "force_breakpoints_n": ("force_breakpoints_n", list, None),
+            "speed_breakpoints_kmh": ("speed_breakpoints_mps", list, 1 / 3.6),
+            "front_share": ("front_share", "table", None),
+            "mode": ("mode", "table", None),
+        }))
+
     def to_dict(self) -> dict:
         return {
             "name": self.name,
@@ -212,3 +411,71 @@ class SplitMap:
             "front_share": [list(r) for r in self.front_share],
             "mode": [list(r) for r in self.mode],
         }
+
+
+def _read_fields(data, source, section, fields: dict) -> dict:
+    """Map TOML keys to constructor arguments, converting units; unknown keys and bad types raise."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"section '{section}' must be a table, got {data!r}", source)
+    out = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"unknown key '{section}.{key}'{did_you_mean(key, fields)}; allowed: "
+                              f"{', '.join(fields)}", source)
+        arg, typ, factor = fields[key]
+        where = f"field '{section}.{key}'"
+        if typ is str:
+            if not isinstance(value, str):
+                raise ConfigError(f"{where}: expected a string, got {value!r}", source)
+            out[arg] = value
+            continue
+        if typ == "table":
+            rows = value if isinstance(value, list) and value and isinstance(value[0], list) else [value]
+            if not all(isinstance(r, list) and all(_is_number(v) for v in r) for r in rows):
+                raise ConfigError(f"{where}: expected a table (list of lists) of numbers, got {value!r}", source)
+            out[arg] = rows
+            continue
+        vals = value if typ is list else [value]
+        if not isinstance(vals, list) or not all(_is_number(v) for v in vals):
+            raise ConfigError(f"{where}: expected {'a list of numbers' if typ is list else 'a number'}, "
+                              f"got {value!r}", source)
+        vals = [float(v) * (factor or 1.0) for v in vals]
+        out[arg] = vals if typ is list else vals[0]
+    return out
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def load_controllers(path) -> dict:
+    """Read a controllers TOML file: optional ``[shift_map]`` and ``[split_map]`` tables.
+
+    Returns
+    -------
+    dict with ``shift_map`` (:class:`ShiftMap` or None) and ``split_map`` (:class:`SplitMap` or None).
+
+    Raises
+    ------
+    ConfigError
+        Missing or malformed file, unknown table or key (with a suggestion),
+        overlapping shift thresholds, a split share outside [0, 1].
+    """
+    import tomllib
+    from pathlib import Path
+
+    p = Path(path)
+    label = str(path)
+    if not p.is_file():
+        raise ConfigError("controllers file does not exist or is not a file", label)
+    try:
+        data = tomllib.loads(p.read_bytes().decode("utf-8-sig"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"not a valid UTF-8 TOML file: {exc}".replace("\n", " "), label) from None
+    allowed = ("shift_map", "split_map")
+    for key in data:
+        if key not in allowed:
+            raise ConfigError(f"unknown table '{key}'{did_you_mean(key, allowed)}; allowed: {', '.join(allowed)}",
+                              label)
+    return {"shift_map": ShiftMap.from_dict(data["shift_map"], label) if "shift_map" in data else None,
+            "split_map": SplitMap.from_dict(data["split_map"], label) if "split_map" in data else None}

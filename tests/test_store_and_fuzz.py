@@ -1,0 +1,132 @@
+"""Run folders are atomic; readers and the problem loader raise only the package's errors."""
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from optikit.config import problem_from_dict
+from optikit.data.cycle import read_time_csv
+from optikit.errors import InputError, OptikitError
+from optikit.results.store import RunWriter
+
+
+def _complete_runs(root: Path):
+    return sorted(p for p in root.rglob("meta.json"))
+
+
+def _write_run(root, i):
+    with RunWriter("race", root=root) as rw:
+        rw.write_json("summary.json", {"i": i, "payload": list(range(2000))})
+
+
+def test_two_runs_at_once_write_two_complete_folders(tmp_path):
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_write_run, args=(tmp_path, i)) for i in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    runs = _complete_runs(tmp_path)
+    assert len(runs) == 2
+    got = sorted(json.loads((r.parent / "summary.json").read_text())["i"] for r in runs)
+    assert got == [0, 1]
+    assert not list(tmp_path.rglob(".tmp-*"))
+
+
+def _slow_run(root):
+    with RunWriter("killed", root=root) as rw:
+        rw.write_json("part1.json", {"a": 1})
+        time.sleep(30)
+        rw.write_json("part2.json", {"b": 2})
+
+
+def test_killed_run_leaves_no_complete_looking_folder(tmp_path):
+    ctx = mp.get_context("spawn")
+    p = ctx.Process(target=_slow_run, args=(tmp_path,))
+    p.start()
+    deadline = time.time() + 30
+    while time.time() < deadline and not list(tmp_path.rglob("part1.json")):
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.join(10)
+    visible = [d for d in (tmp_path / "killed").iterdir() if not d.name.startswith(".")]
+    assert visible == []  # only the hidden temporary folder remains
+    assert _complete_runs(tmp_path) == []
+
+
+def test_failed_run_removes_its_temporary_folder(tmp_path):
+    with pytest.raises(RuntimeError):
+        with RunWriter("failing", root=tmp_path) as rw:
+            rw.write_json("x.json", {})
+            raise RuntimeError("boom")
+    assert list((tmp_path / "failing").iterdir()) == []
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=400))
+def test_time_csv_reader_fuzz_bytes(tmp_path, data):
+    p = tmp_path / "fuzz.csv"
+    p.write_bytes(data)
+    try:
+        read_time_csv(p)
+    except InputError:
+        pass
+
+
+_cells = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.text(max_size=6),
+                   st.integers(-1000, 1000).map(str))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(header=st.lists(st.sampled_from(["time_s", "speed_kmh", "speed_mps", "grade_pct", "grade", "x", ""]),
+                       min_size=1, max_size=4),
+       rows=st.lists(st.lists(_cells, min_size=0, max_size=5), max_size=6))
+def test_time_csv_reader_fuzz_structured(tmp_path, header, rows):
+    p = tmp_path / "fuzz.csv"
+    p.write_text("\n".join([",".join(header)] + [",".join(r) for r in rows]) + "\n")
+    try:
+        cyc = read_time_csv(p)
+    except InputError:
+        return
+    assert (cyc.speed_mps >= 0).all() and (cyc.time_s[1:] > cyc.time_s[:-1]).all()
+
+
+_toml_scalars = st.one_of(st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True),
+                          st.text(max_size=12), st.lists(st.integers(0, 5), max_size=3))
+_keys = st.sampled_from(["mass_kg", "rolling_resistance", "gear_ratio", "layout", "motor", "braking", "soc_min",
+                         "soc_max", "base", "cycle", "name", "kind", "model", "gearbox_efficiency", "x"])
+_sections = st.sampled_from(["problem", "truck", "powertrain", "battery", "motors", "inverters", "study", "oops"])
+
+
+@settings(max_examples=200, deadline=None)
+@given(doc=st.dictionaries(_sections, st.one_of(st.dictionaries(_keys, _toml_scalars, max_size=4), _toml_scalars),
+                           max_size=4))
+def test_problem_loader_fuzz(doc):
+    try:
+        problem_from_dict(doc, "fuzz.toml")
+    except OptikitError as exc:
+        assert isinstance(exc, ValueError)
+        assert "\n" not in str(exc)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(text=st.text(max_size=200))
+def test_problem_file_fuzz_text(tmp_path, text):
+    from optikit.config import load_problem
+
+    p = tmp_path / "p.toml"
+    p.write_text(text)
+    try:
+        load_problem(p)
+    except InputError:
+        pass
+    except (tomllib.TOMLDecodeError,) as exc:  # must have been wrapped
+        pytest.fail(f"raw TOML error escaped: {exc}")
