@@ -520,9 +520,21 @@ def jit_available() -> bool:
     return shutil.which("gcc") is not None or shutil.which("cc") is not None
 
 
+def _jit_dir() -> str:
+    import os
+    import tempfile
+
+    d = os.path.join(tempfile.gettempdir(), f"optikit-jit-{os.getuid() if hasattr(os, 'getuid') else 0}")
+    os.makedirs(d, exist_ok=True)
+    return d
+
+
 def _jit_options() -> dict:
-    return {"jit": True, "compiler": "shell", "jit_cleanup": True,
-            "jit_options": {"flags": ["-O3"], "verbose": False}}
+    """CasADi JIT with the system C compiler; sources and objects go to a temporary folder."""
+    d = _jit_dir()
+    return {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_temp_suffix": True,
+            "jit_name": "optikit_jit",
+            "jit_options": {"flags": ["-O3"], "verbose": False, "directory": d}}
 
 
 def output_index(name: str) -> int:
