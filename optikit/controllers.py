@@ -36,17 +36,23 @@ with ``accel_breakpoints_mps2``, ``upshift_speed_kmh``, ``downshift_speed_kmh``,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from optikit.errors import ConfigError, did_you_mean
 from optikit.nonsmooth import clip, fabs, where_positive
 
-__all__ = ["ShiftMap", "SplitMap", "MODE_BOTH", "MODE_FRONT", "MODE_REAR", "pwl_weights", "pwl_interp",
+__all__ = ["ShiftMap", "SplitMap", "MODE_BOTH", "MODE_FRONT", "MODE_REAR", "MIN_TIME_IN_GEAR_S", "pwl_weights",
+           "pwl_interp",
            "shift_decision", "load_controllers"]
 
 MODE_BOTH, MODE_FRONT, MODE_REAR = 0, 1, 2
+
+#: Minimum time in gear of the ready shift rules (assumption: a typical
+#: automated-manual-transmission setting; long enough that a shift's lost speed
+#: is regained before the next decision). [s]
+MIN_TIME_IN_GEAR_S = 2.0
 
 
 def _as_tuple(x) -> tuple[float, ...]:
@@ -99,12 +105,13 @@ def _is(value, target):
     return where_positive(0.5 - fabs(value - target), 1.0, 0.0)
 
 
-def shift_decision(gear, time_in_gear_s, speed_mps, upshift_mps, downshift_mps, min_time_in_gear_s):
+def shift_decision(gear, time_in_gear_s, speed_mps, upshift_mps, downshift_mps, min_time_in_gear_s, busy=0.0):
     """The shift rule: the gear for this step (floats, arrays or CasADi symbols).
 
     First gear (0) shifts up when ``speed > upshift``, second gear (1) shifts
     down when ``speed < downshift``, and neither before ``min_time_in_gear_s``
-    in the current gear.
+    in the current gear nor while a shift is still in progress (``busy`` = 1,
+    forward simulation only: the backward model's shifts take no time).
 
     The gear is discrete, so the comparisons are exact under any smoothing
     (they are written as plain comparisons, which floats, numpy arrays and
@@ -114,7 +121,7 @@ def shift_decision(gear, time_in_gear_s, speed_mps, upshift_mps, downshift_mps, 
     -------
     (gear, shifted) with ``shifted`` 1 when the gear changed. [-]
     """
-    can = time_in_gear_s >= min_time_in_gear_s
+    can = (time_in_gear_s >= min_time_in_gear_s) * (1.0 - busy)
     up = can * (1.0 - gear) * (speed_mps > upshift_mps)
     down = can * gear * (speed_mps < downshift_mps)
     return gear + up - down, up + down
@@ -171,8 +178,35 @@ class ShiftMap:
 
     @classmethod
     def thesis(cls) -> "ShiftMap":
-        """The thesis's rule: shift at 35 km/h both ways (table 6.1), 0.5 s shifts."""
-        return cls(name="thesis-35kmh")
+        """The thesis's rule: 7.21 / 5.5, shift at 35 km/h both ways (table 6.1), 0.5 s shifts.
+
+        With :data:`MIN_TIME_IN_GEAR_S` in gear (an assumption: the thesis's
+        backward model needs none, but in a forward simulation each shift
+        interrupts traction and costs speed, so a rule with no hysteresis and
+        no minimum time shifts back at once and hunts at 35 km/h).
+        """
+        return cls.at_speed_kmh(35.0, name="thesis-35kmh")
+
+    @classmethod
+    def at_speed_kmh(cls, speed_kmh: float, min_time_in_gear_s: float | None = None, shift_time_s: float = 0.5,
+                     name: str | None = None) -> "ShiftMap":
+        """The simple rule: up- and downshift at one speed, whatever the demand.
+
+        The default for a two-speed problem is ``at_speed_kmh(powertrain.shift_speed_kmh)``.
+
+        Parameters
+        ----------
+        speed_kmh
+            Shift speed. [km/h]
+        min_time_in_gear_s
+            Minimum time in gear; default :data:`MIN_TIME_IN_GEAR_S`. [s]
+        shift_time_s
+            Traction interruption per shift. [s]
+        """
+        v = float(speed_kmh) / 3.6
+        t_min = MIN_TIME_IN_GEAR_S if min_time_in_gear_s is None else min_time_in_gear_s
+        return cls(upshift_speed_mps=(v,), downshift_speed_mps=(v,), min_time_in_gear_s=t_min,
+                   shift_time_s=shift_time_s, name=name or f"shift-at-{speed_kmh:g}kmh")
 
     def thresholds(self, accel_mps2):
         """(upshift, downshift) speeds at the demanded acceleration (linear, held at the ends). [m/s]"""
@@ -287,8 +321,13 @@ class SplitMap:
     def __post_init__(self):
         object.__setattr__(self, "force_breakpoints_n", _as_tuple(self.force_breakpoints_n))
         object.__setattr__(self, "speed_breakpoints_mps", _as_tuple(self.speed_breakpoints_mps))
-        object.__setattr__(self, "front_share", tuple(map(tuple, np.asarray(self.front_share, dtype=float))))
-        object.__setattr__(self, "mode", tuple(map(tuple, np.asarray(self.mode, dtype=int))))
+        share = np.atleast_2d(np.asarray(self.front_share, dtype=float))
+        object.__setattr__(self, "front_share", tuple(tuple(float(x) for x in r) for r in share))
+        m = np.atleast_2d(np.asarray(self.mode, dtype=float))
+        if not np.all(np.isfinite(m) & (m == np.round(m))):
+            raise ConfigError(f"split map '{self.name}': mode values must be 0 (both), 1 (front), 2 (rear), "
+                              f"got {m.tolist()}")
+        object.__setattr__(self, "mode", tuple(tuple(int(x) for x in r) for r in m))
         self.validate()
 
     def validate(self, source: str | None = None) -> None:
@@ -301,8 +340,9 @@ class SplitMap:
             if any(b <= a for a, b in zip(bp, bp[1:])):
                 raise ConfigError(f"split map '{self.name}': {name} must increase", source)
         if not np.all(np.isfinite(s)) or s.min() < 0.0 or s.max() > 1.0:
-            i = np.unravel_index(np.nanargmax(np.abs(np.nan_to_num(s, nan=9) - 0.5)), s.shape)
-            raise ConfigError(f"split map '{self.name}': front_share {s[i]!r} at {i} is outside [0, 1]", source)
+            i, j = (int(k) for k in np.unravel_index(np.nanargmax(np.abs(np.nan_to_num(s, nan=9) - 0.5)), s.shape))
+            raise ConfigError(f"split map '{self.name}': front_share {float(s[i, j]):g} at row {i}, column {j} "
+                              f"(force {f[i]:g} N, speed {v[j] * 3.6:g} km/h) is outside [0, 1]", source)
         if not np.isin(m, (MODE_BOTH, MODE_FRONT, MODE_REAR)).all():
             raise ConfigError(f"split map '{self.name}': mode values must be 0 (both), 1 (front), 2 (rear)", source)
 

@@ -63,8 +63,8 @@ def load_problem_cycle(problem: Problem, cycle: str | None = None):
 def controls_for(model: BackwardModel, cycle, shift_map=None, split_map=None) -> np.ndarray:
     """Per-step controls of the backward model when controllers run the powertrain.
 
-    Two-speed: the gear from ``shift_map`` (default: the thesis's 35 km/h rule,
-    the problem's ``shift_speed_kmh``).  Dual: share and modes from
+    Two-speed: the gear from ``shift_map`` (default: the thesis's rule, shift at
+    the problem's ``shift_speed_kmh`` both ways, with a minimum time in gear).  Dual: share and modes from
     ``split_map`` (default: the fixed ``front_share`` with both motors on).
     """
     from optikit.controllers import ShiftMap
@@ -74,9 +74,8 @@ def controls_for(model: BackwardModel, cycle, shift_map=None, split_map=None) ->
     ctrl = model.default_controls(n)
     pt = model.problem.powertrain
     if model.two_speed:
-        if shift_map is None:
-            v = pt.shift_speed_kmh / 3.6
-            shift_map = ShiftMap(upshift_speed_mps=(v,), downshift_speed_mps=(v,), name="problem-shift-speed")
+        if shift_map is None:  # the forward simulator's default too
+            shift_map = ShiftMap.at_speed_kmh(pt.shift_speed_kmh, name="problem-shift-speed")
         ctrl[0] = shift_map.gear_sequence(data[0], data[1], data[3])
     if model.dual and split_map is not None:
         truck = model.problem.truck

@@ -1,0 +1,152 @@
+"""Figures of the optimisation studies (matplotlib, Agg).  Plots never solve.
+
+* :func:`efficiency_map_with_points`: the drive (motor + inverter) efficiency
+  map as a contour, with a cycle's operating points scattered on it (thesis
+  figs 6.1, 6.4), coloured by gear when the points carry one;
+* :func:`objective_scan`: energy per km against one design variable;
+* :func:`shift_map_figure`: up/downshift thresholds against demanded
+  acceleration over the optimal gear decisions of the cycle.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["efficiency_map_with_points", "operating_points", "objective_scan", "shift_map_figure"]
+
+#: Contour levels of the efficiency maps. [-]
+LEVELS = [0.5, 0.7, 0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.95, 0.96, 0.97, 0.98]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def operating_points(timeseries, axle: str = "rear"):
+    """Operating points of one motor from a backward time series: ``speed_rpm``, ``torque_nm`` (and ``gear``).
+
+    Standing steps (no torque and no speed) are left out.
+    """
+    import pandas as pd
+
+    tq = np.asarray(timeseries[f"{axle}_torque_nm"], dtype=float)
+    w = np.asarray(timeseries[f"{axle}_speed_rad_s"], dtype=float)
+    keep = (np.abs(tq) > 1e-6) | (np.abs(w) > 1e-6)
+    df = pd.DataFrame({"speed_rpm": w[keep] * 60.0 / (2.0 * math.pi), "torque_nm": tq[keep]})
+    if "ctrl_gear" in timeseries:
+        df["gear"] = np.asarray(timeseries["ctrl_gear"])[keep].astype(int)
+    return df
+
+
+def efficiency_map_with_points(problem, motor, inverter, points_df, path, title: str = ""):
+    """Drive efficiency (motor + inverter) over torque and speed with the operating points (PNG).
+
+    Parameters
+    ----------
+    problem
+        The problem (named in the title).
+    motor, inverter
+        Parameter sets whose losses give the map (:mod:`optikit.components.motor`,
+        :mod:`optikit.components.inverter`, via :func:`optikit.results.effmap.efficiency_grid`).
+    points_df
+        DataFrame with ``speed_rpm`` and ``torque_nm`` (and optionally ``gear``, 0/1).
+    path
+        Output file.
+
+    Returns
+    -------
+    Path of the figure.
+    """
+    from optikit.results.effmap import efficiency_grid
+
+    plt = _plt()
+    g = efficiency_grid(motor, inverter)
+    fig, ax = plt.subplots(figsize=(7.2, 5.4))
+    cs = ax.contourf(g["speed_rpm"], g["torque_nm"], g["drive"], levels=LEVELS, cmap="viridis", extend="min")
+    ax.contour(g["speed_rpm"], g["torque_nm"], g["drive"], levels=LEVELS, colors="k", linewidths=0.3)
+    ax.plot(g["speed_rpm"], g["envelope_nm"], "k-", lw=1.2)
+    ax.plot(g["speed_rpm"], -g["envelope_nm"], "k--", lw=0.8)
+    fig.colorbar(cs, ax=ax, label="drive efficiency (motor + inverter) [-]")
+    if points_df is not None and len(points_df):
+        if "gear" in points_df and points_df["gear"].nunique() > 1:
+            for gear, colour in ((0, "tab:red"), (1, "tab:orange")):
+                sel = points_df["gear"] == gear
+                ax.scatter(points_df["speed_rpm"][sel], points_df["torque_nm"][sel], s=4, c=colour, alpha=0.5, lw=0,
+                           label=f"gear {gear + 1} ({int(sel.sum())} steps)")
+            ax.legend(loc="upper right", fontsize=8, markerscale=3)
+        else:
+            ax.scatter(points_df["speed_rpm"], points_df["torque_nm"], s=4, c="tab:red", alpha=0.5, lw=0,
+                       label=f"operating points ({len(points_df)} steps)")
+            ax.legend(loc="upper right", fontsize=8, markerscale=3)
+    ax.set_xlabel("motor speed [rpm]")
+    ax.set_ylabel("motor torque [N·m]")
+    ax.set_title(title or f"{problem.name}: {motor.name}")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def objective_scan(x, kwh_per_km, path, optimum=None, baseline=None, xlabel: str = "ratio [-]"):
+    """Energy per km against one design variable, with the optimum and the baseline marked (PNG)."""
+    plt = _plt()
+    x = np.asarray(x, dtype=float)
+    j = np.asarray(kwh_per_km, dtype=float)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ok = np.isfinite(j)
+    ax.plot(x[ok], j[ok], "o-", ms=3, lw=1, label="scan (exact model)")
+    if optimum is not None:
+        ax.plot([optimum[0]], [optimum[1]], "r*", ms=12, label=f"optimum {optimum[0]:.3f}: {optimum[1]:.4f} kWh/km")
+    if baseline is not None and baseline[1] is not None and math.isfinite(baseline[1]):
+        ax.plot([baseline[0]], [baseline[1]], "ks", ms=6, label=f"baseline {baseline[0]:.3f}: {baseline[1]:.4f} kWh/km")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("battery energy [kWh/km]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def shift_map_figure(shift_map, speed_mps, accel_mps2, gears, path, title: str = ""):
+    """The shift map's thresholds over the optimal gear of every moving step (PNG)."""
+    plt = _plt()
+    v = np.asarray(speed_mps, dtype=float) * 3.6
+    a = np.asarray(accel_mps2, dtype=float)
+    g = np.asarray(gears)
+    fig, ax = plt.subplots(figsize=(6.8, 4.6))
+    mv = v > 0.1
+    for gear, colour in ((0, "tab:red"), (1, "tab:orange")):
+        sel = mv & (g == gear)
+        ax.scatter(v[sel], a[sel], s=4, c=colour, alpha=0.5, lw=0, label=f"optimal gear {gear + 1}")
+    bp = np.asarray(shift_map.accel_breakpoints_mps2)
+    lo = min(a[mv].min() if mv.any() else -1.0, bp.min()) - 0.1
+    hi = max(a[mv].max() if mv.any() else 1.0, bp.max()) + 0.1
+    aa = np.linspace(lo, hi, 200)
+    up, dn = shift_map.thresholds(aa)
+    ax.plot(np.asarray(up) * 3.6, aa, "k-", lw=1.5, label="upshift above")
+    ax.plot(np.asarray(dn) * 3.6, aa, "k--", lw=1.5, label="downshift below")
+    ax.set_xlabel("speed [km/h]")
+    ax.set_ylabel("demanded acceleration [m/s²]")
+    ax.set_title(title or shift_map.name)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, markerscale=3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,183 @@
+"""Shift and split maps: numeric and symbolic forms agree, validation names the bad value."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from optikit.controllers import (MIN_TIME_IN_GEAR_S, MODE_BOTH, MODE_FRONT, MODE_REAR, ShiftMap, SplitMap,
+                                 load_controllers, pwl_interp, pwl_weights, shift_decision)
+from optikit.errors import ConfigError
+
+increasing = st.lists(st.floats(-50, 50, allow_nan=False), min_size=1, max_size=6, unique=True).map(sorted).filter(
+    lambda b: all(y - x > 1e-3 for x, y in zip(b, b[1:])))
+
+
+@settings(max_examples=60, deadline=None)
+@given(bp=increasing, x=st.lists(st.floats(-80, 80, allow_nan=False), min_size=1, max_size=20), seed=st.integers(0, 99))
+def test_pwl_interp_equals_numpy_interp(bp, x, seed):
+    y = np.random.default_rng(seed).normal(size=len(bp))
+    xs = np.asarray(x)
+    w = pwl_weights(xs, bp)
+    np.testing.assert_allclose(sum(w), 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pwl_interp(xs, bp, y), np.interp(xs, bp, y), rtol=0, atol=1e-9)
+
+
+def test_pwl_interp_symbolic_equals_numeric():
+    bp, y = [-1.0, 0.0, 2.0, 5.0], [3.0, -1.0, 4.0, 4.5]
+    x = ca.SX.sym("x")
+    f = ca.Function("f", [x], [pwl_interp(x, bp, y)])
+    for xv in (-3.0, -1.0, -0.3, 0.0, 1.0, 2.0, 4.9, 9.0):
+        assert float(f(xv)) == pytest.approx(np.interp(xv, bp, y), abs=1e-12)
+
+
+def _reference_gear_sequence(m: ShiftMap, v, a, dt):
+    """The rule written out as a plain loop (hand calculation of gear_sequence)."""
+    up = np.interp(a, m.accel_breakpoints_mps2, m.upshift_speed_mps)
+    dn = np.interp(a, m.accel_breakpoints_mps2, m.downshift_speed_mps)
+    g, t_in, out = 0, math.inf, []
+    for k in range(len(v)):
+        if t_in >= m.min_time_in_gear_s:
+            if g == 0 and v[k] > up[k]:
+                g, t_in = 1, 0.0
+            elif g == 1 and v[k] < dn[k]:
+                g, t_in = 0, 0.0
+        out.append(g)
+        t_in += dt
+    return np.array(out)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), t_min=st.sampled_from([0.0, 1.0, 3.0]))
+def test_gear_sequence_follows_the_rule(seed, t_min):
+    rng = np.random.default_rng(seed)
+    m = ShiftMap(accel_breakpoints_mps2=(-0.5, 0.0, 0.8), upshift_speed_mps=(8.0, 9.0, 12.0),
+                 downshift_speed_mps=(7.0, 8.5, 10.0), min_time_in_gear_s=t_min)
+    v = np.abs(np.cumsum(rng.normal(0, 0.8, 300))) + 5.0
+    a = np.gradient(v)
+    np.testing.assert_array_equal(m.gear_sequence(v, a, 1.0), _reference_gear_sequence(m, v, a, 1.0))
+
+
+def test_shift_decision_symbolic_equals_numeric():
+    syms = ca.SX.sym("s", 7)
+    f = ca.Function("f", [syms], list(shift_decision(*[syms[i] for i in range(7)])))
+    for case in ((0, 5.0, 10.0, 9.7, 9.0, 2.0, 0), (0, 1.0, 10.0, 9.7, 9.0, 2.0, 0), (1, 5.0, 8.0, 9.7, 9.0, 2.0, 0),
+                 (1, 5.0, 8.0, 9.7, 9.0, 2.0, 1), (0, math.inf, 9.7, 9.7, 9.7, 0.0, 0)):
+        g, s = shift_decision(*case)
+        gs, ss = f(case)
+        assert float(gs) == pytest.approx(float(g)) and float(ss) == pytest.approx(float(s))
+    # hysteresis: speed between the thresholds keeps the gear
+    assert float(shift_decision(0, 10, 9.2, 9.7, 9.0, 0)[0]) == 0
+    assert float(shift_decision(1, 10, 9.2, 9.7, 9.0, 0)[0]) == 1
+    # a shift in progress blocks the next one
+    assert float(shift_decision(1, 10, 5.0, 9.7, 9.0, 0, busy=1)[0]) == 1
+
+
+def test_thresholds_expr_equals_thresholds_and_takes_symbolic_tables():
+    m = ShiftMap(accel_breakpoints_mps2=(0.0, 0.5, 1.0), upshift_speed_mps=(8.0, 10.0, 12.0),
+                 downshift_speed_mps=(7.0, 9.0, 11.0))
+    a = np.linspace(-1, 2, 31)
+    up, dn = m.thresholds(a)
+    up2, dn2 = m.thresholds_expr(a)
+    np.testing.assert_allclose(up2, up, atol=1e-12)
+    np.testing.assert_allclose(dn2, dn, atol=1e-12)
+    vec = ca.SX.sym("v", m.parameter_vector().size)
+    x = ca.SX.sym("a")
+    f = ca.Function("f", [x, vec], list(m.thresholds_expr(x, vec)))
+    for av in a:
+        u, d = f(av, m.parameter_vector())
+        assert float(u) == pytest.approx(np.interp(av, (0, 0.5, 1), (8, 10, 12)), abs=1e-12)
+        assert float(d) == pytest.approx(np.interp(av, (0, 0.5, 1), (7, 9, 11)), abs=1e-12)
+
+
+def test_thesis_shift_map():
+    m = ShiftMap.thesis()
+    assert m.upshift_speed_mps[0] * 3.6 == pytest.approx(35.0)
+    assert m.downshift_speed_mps[0] * 3.6 == pytest.approx(35.0)
+    assert m.shift_time_s == pytest.approx(0.5)
+    assert m.min_time_in_gear_s == pytest.approx(MIN_TIME_IN_GEAR_S)
+
+
+def test_overlapping_thresholds_are_named():
+    with pytest.raises(ConfigError, match=r"overlap at breakpoint 1 .*downshift 40.00 km/h > upshift 36.00 km/h"):
+        ShiftMap(accel_breakpoints_mps2=(0.0, 1.0), upshift_speed_mps=(10.0, 10.0),
+                 downshift_speed_mps=(9.0, 40 / 3.6))
+
+
+def _random_split(seed: int) -> SplitMap:
+    rng = np.random.default_rng(seed)
+    return SplitMap(force_breakpoints_n=(-2e4, 0.0, 1e4, 3e4), speed_breakpoints_mps=(0.0, 8.0, 20.0),
+                    front_share=rng.uniform(0, 1, (4, 3)), mode=rng.integers(0, 3, (4, 3)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_split_lookup_expr_equals_lookup(seed):
+    m = _random_split(seed)
+    rng = np.random.default_rng(seed + 10)
+    f = np.r_[rng.normal(0, 2e4, 400), [-2e4, 0.0, 5e3, 2e4, 4e4]]  # includes breakpoints and midpoints
+    v = np.r_[rng.uniform(-1, 30, 400), [0.0, 4.0, 8.0, 14.0, 20.0]]
+    for a, b in zip(m.lookup(f, v), m.lookup_expr(f, v)):
+        np.testing.assert_allclose(b, a, atol=1e-12)
+    fs, vs, vec = ca.SX.sym("f"), ca.SX.sym("v"), ca.SX.sym("m", m.parameter_vector().size)
+    g = ca.Function("g", [fs, vs, vec], list(m.lookup_expr(fs, vs, vec)))
+    ref = m.lookup(f[:50], v[:50])
+    for i in range(50):
+        out = g(f[i], v[i], m.parameter_vector())
+        for j in range(3):
+            assert float(out[j]) == pytest.approx(float(ref[j][i]), abs=1e-12)
+
+
+def test_equal_split_and_modes():
+    share, on_f, on_r = SplitMap.equal().lookup_expr(np.array([-1e4, 0, 5e4]), np.array([0, 10, 20]))
+    np.testing.assert_allclose(share, 0.5)
+    np.testing.assert_allclose(on_f, 1.0)
+    np.testing.assert_allclose(on_r, 1.0)
+    m = SplitMap(force_breakpoints_n=(0.0, 1e4), speed_breakpoints_mps=(0.0,), front_share=((0.3,), (0.7,)),
+                 mode=((MODE_REAR,), (MODE_FRONT,)))
+    s, f, r = m.lookup_expr(np.array([1e3, 9e3]), np.array([5.0, 5.0]))
+    np.testing.assert_allclose(s, [0.0, 1.0])
+    np.testing.assert_allclose(f, [0.0, 1.0])
+    np.testing.assert_allclose(r, [1.0, 0.0])
+    assert MODE_BOTH == 0
+
+
+def test_split_share_outside_unit_interval_is_named():
+    msg = r"front_share 1.2 at row 0, column 1 \(force 0 N, speed 36 km/h\) is outside \[0, 1\]"
+    with pytest.raises(ConfigError, match=msg):
+        SplitMap(force_breakpoints_n=(0.0,), speed_breakpoints_mps=(0.0, 10.0), front_share=((0.5, 1.2),),
+                 mode=((0, 0),))
+
+
+def test_maps_round_trip_through_dicts():
+    m = ShiftMap(accel_breakpoints_mps2=(0.0, 1.0), upshift_speed_mps=(10.0, 12.0), downshift_speed_mps=(9.0, 11.0),
+                 min_time_in_gear_s=3.0, shift_time_s=0.4, name="x")
+    m2 = ShiftMap.from_dict(m.to_dict())
+    np.testing.assert_allclose(m2.parameter_vector(), m.parameter_vector(), rtol=1e-12)
+    s = _random_split(4)
+    s2 = SplitMap.from_dict(s.to_dict())
+    np.testing.assert_allclose(s2.parameter_vector(), s.parameter_vector(), rtol=1e-12)
+
+
+def test_load_controllers(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[shift_map]\nupshift_speed_kmh = [36.0]\ndownshift_speed_kmh = [30.0]\nmin_time_in_gear_s = 2\n'
+                 '[split_map]\nforce_breakpoints_n = [0.0, 20000.0]\nspeed_breakpoints_kmh = [0.0]\n'
+                 'front_share = [[0.2], [0.5]]\nmode = [[2], [0]]\n')
+    c = load_controllers(p)
+    assert c["shift_map"].upshift_speed_mps[0] == pytest.approx(10.0)
+    assert c["split_map"].shape == (2, 1)
+    p.write_text('[shift_map]\nupshift_speed_kmh = [30.0]\ndownshift_speed_kmh = [36.0]\n')
+    with pytest.raises(ConfigError, match="overlap"):
+        load_controllers(p)
+    p.write_text('[shift_map]\nupshift_sped_kmh = [30.0]\n')
+    with pytest.raises(ConfigError, match="did you mean 'upshift_speed_kmh'"):
+        load_controllers(p)
+    p.write_text('[split_mao]\n')
+    with pytest.raises(ConfigError, match="did you mean 'split_map'"):
+        load_controllers(p)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_controllers(tmp_path / "missing.toml")
