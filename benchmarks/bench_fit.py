@@ -26,17 +26,19 @@ lsq with the ``match`` polish, and pso's match share over seeds 0-4 (the
 thesis's five sample runs).  The last line is ``ratio: <pso_time / lsq_time>x``
 on the VECTO map.
 
-Run: ``.venv/bin/python benchmarks/bench_fit.py``.
+Run: ``.venv/bin/python benchmarks/bench_fit.py`` (a few seconds).  With
+``--certify`` it also runs :func:`optikit.fitting.pso.max_match_share`, the
+branch and bound that certifies the largest match share any constants in the
+swarm's box reach on the VECTO map (minutes), before the ratio line.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -83,7 +85,12 @@ def bench(name, data, prep_s):
     return t_pso / t_lsq
 
 
-def main():
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="lsq vs pso on the same maps")
+    parser.add_argument("--certify", action="store_true",
+                        help="also certify the largest match share on the VECTO map (branch and bound, minutes)")
+    parser.add_argument("--time-limit-s", type=float, default=900.0, help="time limit of --certify [s]")
+    args = parser.parse_args(argv)
     motor = load_param_set("motor", "elfa-200")
     inverter = load_param_set("inverter", "skim600gd126dlm")
     fit_lsq(loss_data(synthetic_map(motor), motor))  # warm-up (imports, first calls)
@@ -101,6 +108,16 @@ def main():
     bench("synthetic elfa-200 drive map, 0.2-pt noise", syn, prep_syn)
     print()
     ratio = bench("VECTO generic PMSM drive map at the elfa-200 corner", vecto, prep_vecto)
+    if args.certify:
+        from optikit.fitting.pso import max_match_share
+
+        cert = max_match_share(vecto, incumbent=fit_pso(vecto, seed=0).constants_array,
+                               time_limit_s=args.time_limit_s)
+        print(f"certified maximum match share over the pso box: {100 * cert.match_share:.2f} % "
+              f"(upper bound {100 * cert.stats['upper_bound_share']:.2f} %, status {cert.status}, "
+              f"{cert.stats['nodes']} nodes, {cert.runtime_s:.1f} s)")
+        print("  at " + ", ".join(f"{k} {v:.5g}" for k, v in cert.constants.items())
+              + f"; RMS {cert.rms_error_pts:.2f} pt")
     print(f"ratio: {ratio:.1f}x")
 
 

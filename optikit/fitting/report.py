@@ -260,7 +260,8 @@ def plot_error_map(data: LossData, constants, path: str | Path | None = None, ti
     tri.set_mask(outside)
     levels = np.linspace(-lim, lim, 21)
     cs = ax.tricontourf(tri, np.clip(e, -lim, lim), levels=levels, cmap="RdBu_r", extend="both")
-    ax.tricontour(tri, e, levels=[-MATCH_TOLERANCE_PTS, MATCH_TOLERANCE_PTS], colors="k", linewidths=0.8)
+    ax.tricontour(tri, e, levels=[-MATCH_TOLERANCE_PTS, MATCH_TOLERANCE_PTS], colors="k", linewidths=0.8,
+                  linestyles="solid")
     ax.plot(x, y, ".", ms=1.5, color="0.3")
     cb = fig.colorbar(cs, ax=ax)
     cb.set_label("η_model − η_map [percentage points]")

@@ -154,16 +154,46 @@ def flat_trip(draw):
     return Cycle("trip", t, v, np.zeros_like(v))
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(cyc=flat_trip(), dm=st.floats(100, 10000), dcr=st.floats(1e-4, 3e-3))
-def test_more_mass_or_rolling_resistance_never_lowers_energy(cyc, dm, dcr):
-    p = default_problem()
+def _all_regen_case(ts):
+    """Serial blending's first case (the motor takes the whole braking demand), per step."""
+    braking = ts["wheel_force_demand_n"] < 0
+    return braking & (ts["friction_force_n"] <= 1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(cyc=flat_trip(), dm=st.floats(100, 10000), dcr=st.floats(1e-4, 3e-3),
+       blending=st.sampled_from(["serial", "parallel"]))
+def test_more_mass_or_rolling_resistance_never_lowers_energy(cyc, dm, dcr, blending):
+    """On flat trips from rest to rest, more mass or c_r never lowers the battery energy.
+
+    The thesis's serial rule is discontinuous (the regenerative share jumps from
+    100 % to 70 % of the demand when the motor cannot take all of it), so a
+    larger c_r, which lowers the braking demand, can move a step into the
+    all-regenerative case and save energy.  Trips the truck cannot follow are
+    skipped (an unmet demand costs no energy).  For serial blending the property is
+    asserted where no step changes case, which isolates that jump; parallel
+    blending is continuous and monotone everywhere.
+    """
+    p = problem_from_dict({"powertrain": {"braking": blending}})
     model = BackwardModel(p)
-    e0 = model.evaluate(cyc).summary["energy_kwh"]
-    e_m = model.evaluate(cyc, params={"mass_kg": p.truck.mass_kg + dm}).summary["energy_kwh"]
-    e_c = model.evaluate(cyc, params={"rolling_resistance": p.truck.rolling_resistance + dcr}).summary["energy_kwh"]
-    assert e_m >= e0 - 1e-12
-    assert e_c >= e0 - 1e-12
+    base = model.evaluate(cyc)
+    for override in ({"mass_kg": p.truck.mass_kg + dm},
+                     {"rolling_resistance": p.truck.rolling_resistance + dcr}):
+        pert = model.evaluate(cyc, params=override)
+        if pert.summary["infeasible_steps"]:  # demand beyond the envelope is unmet, not paid for
+            continue
+        if blending == "serial" and (_all_regen_case(base.timeseries) != _all_regen_case(pert.timeseries)).any():
+            continue
+        assert pert.summary["energy_kwh"] >= base.summary["energy_kwh"] - 1e-12, override
+
+
+def test_serial_rule_discontinuity_is_real():
+    """A step just past the motor's capacity recovers less than one just inside it (section 3.5.2)."""
+    from optikit.components import brakes
+
+    inside = brakes.serial(9999.0, 10000.0, 0.3)["regen_rear"]
+    past = brakes.serial(10001.0, 10000.0, 0.3)["regen_rear"]
+    assert inside == pytest.approx(9999.0) and past == pytest.approx(0.7 * 10001.0)
 
 
 def test_dual_equal_split_uses_both_motors(urban):

@@ -246,6 +246,11 @@ def test_cached_simulation_equals_simulate(tmp_path):
         {"truck.drag_coefficient": 0.5, "truck.frontal_area_m2": 8.0, "powertrain.gearbox_efficiency": 0.93},
         {"powertrain.v_min_regen_kmh": 10.0, "truck.aux_power_w": 5000.0, "motors.elfa-200.k_h": 20.0},
         {"battery.usable_energy_kwh": 400.0, "battery.soc_initial": 0.5},  # outside the parameter vector
+        {"powertrain.layout": "two-speed", "powertrain.gear_ratio_2": 5.0},
+        {"powertrain.layout": "two-speed", "powertrain.gear_ratio_2": 4.2, "truck.mass_kg": 33000.0},
+        {"powertrain.layout": "dual", "powertrain.braking": "dual", "powertrain.front_gear_ratio": 8.0},
+        {"powertrain.layout": "dual", "powertrain.braking": "dual", "powertrain.torque_scale": 0.8,
+         "motors.elfa-160.k_c": 0.003},
     ]
     keys = set()
     for values in cases + cases[::-1]:  # the second pass hits the cache
@@ -259,7 +264,8 @@ def test_cached_simulation_equals_simulate(tmp_path):
                     np.testing.assert_allclose(got[k][kk], v[kk], rtol=1e-12, atol=1e-12)
             else:
                 np.testing.assert_allclose(got[k], v, rtol=1e-12, atol=0)
-    assert len(keys) == 2  # one structure for the parameter-vector cases, one for the battery case
+    # one structure for the single-ratio parameter-vector cases, one each for the battery case, two-speed, dual
+    assert len(keys) == 4
 
 
 def test_distance_based_cycle_is_converted_per_point(study):
@@ -573,3 +579,39 @@ def test_point_that_always_kills_its_worker_becomes_an_error_row(study, tmp_path
     assert len(bad) == 1 and bad.iloc[0]["truck.mass_kg"] == 40000.0 and bad.iloc[0]["powertrain.gear_ratio"] == 9.0
     assert "KilledWorker" in bad.iloc[0]["error"]
     assert len(_raw_rows(res.path)) == 12
+
+
+class _FakeOptimisation:
+    def __init__(self, problem, cycles, validate, write):
+        self.status = "optimal"
+        self._d = {"objective": problem.truck.mass_kg / 1e4, "cycles": [c.name for c in cycles],
+                   "weights": list(problem.cycle_weights), "validate": validate, "write": write,
+                   "design": {"gear_ratio": problem.powertrain.gear_ratio}}
+
+    def to_dict(self):
+        return dict(self._d)
+
+
+def test_optimise_points_take_all_cycles_at_once(study, monkeypatch, capsys, _results_in_tmp):
+    """The optimise plumbing, with a stand-in for optikit.study.optimise (tested for real when it exists)."""
+    import types
+
+    fake = types.ModuleType("optikit.study")
+
+    def optimise(problem, cycles, validate=True, write=True):
+        return _FakeOptimisation(problem, cycles, validate, write)
+
+    fake.optimise = optimise
+    monkeypatch.setitem(__import__("sys").modules, "optikit.study", fake)
+    body = SWEEP.format(name="opt", batch=4).replace('[sweep]\n', '[sweep]\naction = "optimise"\n')
+    res = run_sweep(study(body + "[options]\nvalidate = false\n"), serial=True, progress=False)
+    df = res.table
+    assert len(df) == 12 and (df["status"] == "optimal").all()  # one point per design, not per cycle
+    assert (df["cycle"] == "tiny+fastsim_us06[:60s]").all()
+    assert df["cycles"].iloc[0] == json.dumps(["tiny", "fastsim_us06[:60s]"])
+    assert (df["write"] == False).all() and (df["validate"] == False).all()  # noqa: E712
+    assert df["design.gear_ratio"].tolist() == df["powertrain.gear_ratio"].tolist()
+    np.testing.assert_allclose(df["objective"], df["truck.mass_kg"] / 1e4)
+    bad = study(body + "[options]\nvalidat = false\n", name="bad.toml")
+    assert main(["sweep", str(bad), "--serial"]) == 2
+    assert "unknown key 'options.validat' for action 'optimise' (did you mean 'validate'?)" in capsys.readouterr().err
