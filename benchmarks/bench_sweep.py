@@ -74,6 +74,7 @@ def _run(spec_path: Path, root: Path, **kw):
     assert res.status == "complete" and len(res.table) == res.n_points, res.to_dict()
     assert (res.table["status"] != "error").all(), res.table["error"].dropna().tolist()[:3]
     model = float(res.table["model_s"].sum())
+    model_cpu = float(res.table["model_cpu_s"].sum())
     n = res.n_new
     n_w = max(1, res.workers)
     return {
@@ -85,7 +86,9 @@ def _run(spec_path: Path, root: Path, **kw):
         "run_s": res.run_s,
         "rate": n / res.run_s,
         "model_ms": 1e3 * model / n,
+        "model_cpu_ms": 1e3 * model_cpu / n,
         "overhead_ms": 1e3 * (n_w * res.run_s - model) / n,
+        "in_point_ms": 1e3 * float((res.table["point_s"] - res.table["model_s"]).mean()),
     }
 
 
@@ -111,22 +114,25 @@ def main() -> None:
           f"({1 / plain:.1f} points/s)")
     print()
     head = f"{'run':<22}{'points':>7}{'batch':>7}{'start s':>9}{'run s':>8}{'points/s':>10}" \
-           f"{'model ms/pt':>13}{'overhead ms/pt':>16}"
+           f"{'model ms/pt':>13}{'(cpu ms/pt)':>13}{'overhead ms/pt':>16}"
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['label']:<22}{r['points']:>7}{r['batch']:>7}{r['startup_s']:>9.2f}{r['run_s']:>8.2f}"
-              f"{r['rate']:>10.1f}{r['model_ms']:>13.2f}{r['overhead_ms']:>16.2f}")
+              f"{r['rate']:>10.1f}{r['model_ms']:>13.2f}{r['model_cpu_ms']:>13.2f}{r['overhead_ms']:>16.2f}")
     w1, w2 = rows[1], rows[2]
     speedup = w2["rate"] / w1["rate"]
     eff = speedup / 2.0
+    print("(model ms/pt is wall time inside the model call, cpu ms/pt its CPU time: wall well above CPU means the")
+    print(" workers did not have a CPU each, the machine being shared)")
     print()
     print(f"speed-up 2 workers / 1 worker: {speedup:.2f}x, scaling efficiency {100 * eff:.0f} %")
     print(f"cache gain: plain simulate() {1e3 * plain:.1f} ms/point vs {w1['model_ms']:.1f} ms/point of model "
           f"time with the worker's cached model")
     ratio = w1["model_ms"] / w1["overhead_ms"] if w1["overhead_ms"] > 0 else float("inf")
     print(f"engine overhead on 1 worker: {w1['overhead_ms']:.2f} ms/point against {w1['model_ms']:.2f} ms/point "
-          f"of model time")
+          f"of model time ({w1['in_point_ms']:.2f} ms building the point's problem and row on the worker, "
+          f"{w1['overhead_ms'] - w1['in_point_ms']:.2f} ms between points: scheduling, transfer, batch start)")
     print("ratio below = model time per point / engine overhead per point, 1 worker")
     print(f"ratio: {ratio:.1f}x")
 

@@ -57,8 +57,8 @@ def register(subparsers) -> None:
     p.add_argument("--inverter", default="skim600gd126dlm", help="inverter parameter set or TOML file for "
                                                                  "--kind drive (default skim600gd126dlm)")
     p.add_argument("--method", choices=METHODS, default="lsq", help="lsq (default) or pso")
-    p.add_argument("--weights", choices=WEIGHTS, default="efficiency", help=_WEIGHTS_HELP)
-    p.add_argument("--polish", choices=POLISH, default="none", help=_POLISH_HELP)
+    p.add_argument("--weights", choices=WEIGHTS, default=None, help=_WEIGHTS_HELP)
+    p.add_argument("--polish", choices=POLISH, default=None, help=_POLISH_HELP)
     p.add_argument("--rated-speed-rpm", type=float, default=None,
                    help="n_rated of a VECTO map [rpm] (default: the motor's P_max / T_max)")
     p.add_argument("--rated-torque-nm", type=float, default=None,
@@ -82,6 +82,7 @@ def _check_positive(name: str, value, integer: bool = False) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from optikit.config import load_param_set
+    from optikit.errors import InputError
     from optikit.fitting import fit_lsq, fit_pso, loss_data, plot_error_map, read_efficiency_map, write_motor_toml
     from optikit.fitting.maps import CONSTANT_NAMES
 
@@ -89,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
     _check_positive("rated-torque-nm", args.rated_torque_nm)
     _check_positive("swarm", args.swarm, integer=True)
     _check_positive("iterations", args.iterations, integer=True)
+    if args.method == "pso" and (args.weights or args.polish):
+        raise InputError("arguments --weights and --polish apply to --method lsq, not pso")
     motor = load_param_set("motor", args.motor)
     t_rated = args.rated_torque_nm or motor.max_torque_nm
     n_rated = args.rated_speed_rpm or (motor.peak_power_w / t_rated) * 60.0 / (2.0 * math.pi)
@@ -97,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     inverter = load_param_set("inverter", args.inverter) if kind == "drive" else None
     data = loss_data(emap, motor, inverter, kind)
     if args.method == "lsq":
-        res = fit_lsq(data, weights=args.weights, polish=args.polish, seed=args.seed)
+        res = fit_lsq(data, weights=args.weights or "efficiency", polish=args.polish or "none", seed=args.seed)
     else:
         res = fit_pso(data, swarm_size=args.swarm, iterations=args.iterations, seed=args.seed)
     if args.out:
@@ -123,9 +126,9 @@ def run(args: argparse.Namespace) -> int:
           + "".join(f"\n  excluded, {reason}: {n}" for reason, n in res.excluded.items()))
     rows = []
     for n in CONSTANT_NAMES:
-        row = {"constant": n, "fitted": res.constants[n], f"{motor.name}": getattr(motor, n)}
+        row = {"constant": n, "fitted": f"{res.constants[n]:.6g}", f"{motor.name}": f"{getattr(motor, n):.6g}"}
         if res.standard_errors is not None:
-            row["std_error"] = res.standard_errors[n]
+            row["std_error"] = f"{res.standard_errors[n]:.3g}"
         rows.append(row)
     print()
     print_table(rows)

@@ -17,8 +17,8 @@ import math
 from optikit.cli._common import print_json, print_table
 
 #: Output columns shown in the summary when present, in this order.
-KEY_OUTPUTS = ("kwh_per_km", "energy_kwh", "range_km", "infeasible_steps", "energy_gap_pct", "passed", "objective",
-               "success")
+KEY_OUTPUTS = ("kwh_per_km", "energy_kwh", "range_km", "infeasible_steps", "energy_gap_pct", "passed",
+               "objective_kwh_per_km", "objective", "success")
 #: Rows listed in full up to this many points; beyond, the best few.
 FULL_TABLE_MAX = 20
 BEST_N = 5
@@ -87,12 +87,13 @@ def _status_rows(table) -> list[dict]:
 
 def _point_rows(table, params: list[str]) -> tuple[list[dict], list[str]]:
     outs = [c for c in KEY_OUTPUTS if c in table.columns]
+    outs += [c for c in table.columns if c.startswith("design.") and c not in params][:4]  # optimise
     cols = ["point", "cycle", *params, "status", *outs]
     view = table
     if len(table) > FULL_TABLE_MAX and "kwh_per_km" in table.columns:
         view = table[table["status"] != "error"].nsmallest(BEST_N, "kwh_per_km")
-    elif len(table) > FULL_TABLE_MAX and "objective" in table.columns:
-        view = table[table["status"] != "error"].nsmallest(BEST_N, "objective")
+    elif len(table) > FULL_TABLE_MAX and "objective_kwh_per_km" in table.columns:
+        view = table[table["status"] != "error"].nsmallest(BEST_N, "objective_kwh_per_km")
     elif len(table) > FULL_TABLE_MAX:
         view = table.head(BEST_N)
     rows = []

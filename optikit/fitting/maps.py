@@ -70,8 +70,8 @@ VECTO_COLUMNS = ("speed_norm", "torque_norm", "pel_norm", "efficiency_derived")
 CONSTANT_NAMES = ("k_c", "k_h", "k_ed", "k_w")
 
 _RPM_TO_RAD_S = 2.0 * math.pi / 60.0
-#: Relative tolerance on the envelope: a point on the corner is inside. [-]
-ENVELOPE_RTOL = 1e-9
+#: Relative tolerance on the envelope: a point on its boundary, rounded as a file writes it, is inside. [-]
+ENVELOPE_RTOL = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,7 +91,7 @@ class EfficiencyMap:
     source
         The file it came from.
     file_format
-        ``"long"`` or ``"vecto"``.
+        ``"long"``, ``"vecto"`` or ``"synthetic"`` (:func:`synthetic_map`).
     efficiency_unit
         How the file gave efficiency: ``"fraction"``, ``"percent"`` or
         ``"pel_norm"`` (derived from the normalised electrical power). [-]
@@ -383,7 +383,8 @@ def restrict_to_envelope(emap: EfficiencyMap, motor) -> EfficiencyMap:
 
     Inside means ``n <= n_max`` and ``-T_regen(ω) <= T <= T_max(ω)`` of
     :mod:`optikit.components.motor`, with a relative tolerance of
-    :data:`ENVELOPE_RTOL` so that a point on the corner is inside.
+    :data:`ENVELOPE_RTOL` (0.1 %) so that a point on the boundary, rounded as
+    a file writes it, is inside.
     """
     from optikit.components import motor as motor_c
 

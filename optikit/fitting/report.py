@@ -43,6 +43,8 @@ __all__ = [
 MATCH_TOLERANCE_PTS = 0.5
 #: Guard so that a point exactly on the tolerance counts as a match despite rounding. [percentage points]
 _MATCH_EPS_PTS = 1e-9
+#: Largest default colour limit of the error map. [percentage points]
+_PLOT_LIMIT_MAX_PTS = 10.0
 #: The thesis's PSO result for the ELFA 200 kW motor on the DAF drive map (section 3.2.2).
 THESIS_PSO_CONSTANTS = {"k_c": 0.001882, "k_h": 14.7255, "k_ed": 0.003641, "k_w": 1.7761e-5}
 
@@ -54,12 +56,13 @@ class FitResult:
     Attributes
     ----------
     method
-        ``"lsq"`` or ``"pso"``.
+        ``"lsq"``, ``"pso"`` or ``"bnb"`` (:func:`optikit.fitting.pso.max_match_share`).
     status
         What the solver reports: ``"optimal"`` (a certified global optimum of
         the stated objective), ``"local"`` (a local one, after a polish),
         ``"max_iterations"`` (PSO: the iteration budget ran out; no
-        certificate), ``"failed"``.
+        certificate), ``"time_limit"`` (branch and bound stopped with a gap),
+        ``"failed"``.
     success
         The solver returned constants that are usable.
     constants
@@ -230,7 +233,8 @@ def plot_error_map(data: LossData, constants, path: str | Path | None = None, ti
     title
         Figure title; by default the match share and RMS error.
     limit_pts
-        Colour scale ±limit; by default the 98th percentile of ``|Δη|``. [percentage points]
+        Colour scale ±limit; by default the 98th percentile of ``|Δη|``, kept
+        within 1 to 10 points (larger errors saturate). [percentage points]
 
     Returns
     -------
@@ -249,7 +253,8 @@ def plot_error_map(data: LossData, constants, path: str | Path | None = None, ti
     fig = Figure(figsize=(7.5, 5.5), dpi=120)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    lim = float(limit_pts) if limit_pts else max(float(np.percentile(np.abs(e), 98)), 2 * MATCH_TOLERANCE_PTS)
+    lim = float(limit_pts) if limit_pts else float(np.clip(np.percentile(np.abs(e), 98), 2 * MATCH_TOLERANCE_PTS,
+                                                             _PLOT_LIMIT_MAX_PTS))
     tri = mtri.Triangulation(x, y)
     xc = x[tri.triangles].mean(axis=1)
     yc = y[tri.triangles].mean(axis=1)
@@ -267,9 +272,9 @@ def plot_error_map(data: LossData, constants, path: str | Path | None = None, ti
     cb.set_label("η_model − η_map [percentage points]")
     ax.set_xlabel("speed [rpm]")
     ax.set_ylabel("torque [N·m]")
-    fig_ = evaluate(data, k)
-    ax.set_title(title or (f"{data.kind} map fit: {100 * fig_['match_share']:.1f} % within ±0.5 pt (black), "
-                           f"RMS {fig_['rms_error_pts']:.2f} pt"), fontsize=9)
+    figures = evaluate(data, k)
+    ax.set_title(title or (f"{data.kind} map fit: {100 * figures['match_share']:.1f} % within ±0.5 pt (black), "
+                           f"RMS {figures['rms_error_pts']:.2f} pt"), fontsize=9)
     fig.tight_layout()
     if path is not None:
         fig.savefig(path)

@@ -239,7 +239,7 @@ class OptimisationResult:
             "last_iterate": self.last_iterate,
             "validation": self.validation,
             "run_dir": self.run_dir,
-            **{k: jsonable(v) for k, v in self.extra.items() if _reportable(v)},
+            **{k: jsonable(v) for k, v in self.extra.items() if _reportable(v) and not str(k).startswith("_")},
         }
 
 
@@ -251,14 +251,17 @@ def _reportable(v) -> bool:
 
 
 def jsonable(v):
-    """``v`` with objects that have ``to_dict`` replaced by it, recursively (for JSON output)."""
+    """``v`` with objects that have ``to_dict`` replaced by it, recursively (for JSON output).
+
+    Dict keys starting with ``_`` are private (objects kept for the orchestrator) and left out.
+    """
     if hasattr(v, "to_dict") and not isinstance(v, dict) and callable(v.to_dict):
         try:
             return v.to_dict()
         except TypeError:
             return repr(v)
     if isinstance(v, dict):
-        return {k: jsonable(x) for k, x in v.items() if _reportable(x)}
+        return {k: jsonable(x) for k, x in v.items() if _reportable(x) and not str(k).startswith("_")}
     if isinstance(v, (list, tuple)):
         return [jsonable(x) for x in v]
     return v
@@ -785,7 +788,7 @@ class RatioEvaluator:
         """Scratch blocks holding, for each ratio, the steps it is weighted on (cached for the last ``W``)."""
         key = W.tobytes()
         if getattr(self, "_nlp_key", None) == key:
-            return self._nlp_slots
+            return self._nlp_slots[: W.shape[0]]
         f = self._compiled("nlp")
         slots = getattr(self, "_nlp_slots", None) or []
         B = self.B

@@ -140,16 +140,17 @@ def feasible_interval(evaluator: RatioEvaluator, req: Requirements, step_ok: np.
         k_hi = int(np.flatnonzero(ok)[np.argmin(iv["hi"][ok])])
         cands_lo.append((float(iv["lo"][k_lo]), f"torque envelope at {step_label(evaluator, k_lo)}"))
         cands_hi.append((float(iv["hi"][k_hi]), f"motor speed limit at {step_label(evaluator, k_hi)}"))
+    tol = 1e-7  # bisection noise: a later candidate must be tighter than this (relative) to take over
     for v, name in cands_lo:
         if math.isnan(v):
             lo = Bound(math.inf, name + " (no ratio in bounds meets it)")
-        elif v > lo.value:
-            lo = Bound(v, name)
+        elif v > lo.value:  # the tighter value always; the name only if tighter beyond the noise
+            lo = Bound(v, name if v > lo.value * (1 + tol) or math.isinf(lo.value) else lo.source)
     for v, name in cands_hi:
         if math.isnan(v):
             hi = Bound(-math.inf, name + " (no ratio in bounds meets it)")
         elif v < hi.value:
-            hi = Bound(v, name)
+            hi = Bound(v, name if v < hi.value * (1 - tol) or math.isinf(hi.value) else hi.source)
     return lo, hi, iv, rb
 
 

@@ -42,16 +42,21 @@ braking step the per-step problem is solved again on the new SoC trajectory
 (at most three times; the count and the separable-vs-exact gap are reported).
 
 *Outer problem, the ratios (``optimise_ratios = true``).*  ``J*(g_f, g_r)`` =
-sum of the per-step minima.  A coarse scan over the box allowed by the
-requirements (``ratio_scan_points`` per axis) picks a start; IPOPT then solves
-the joint NLP in ``(g_f, g_r, u_k)`` with the modes and the braking shares
-fixed at the inner optimum (a smoothed copy of the model, ``nlp_smooth_eps``),
-subject to the per-step envelope and speed margins and the requirements
-(:func:`~optikit.problems.common.requirement_margins`, both axles at top speed,
-their start-up forces summed for gradeability).  The exact inner problem is
-solved again at the new ratios (modes may change); the loop stops when the
-exact ``J*`` no longer decreases or the ratios move by less than 1e-4.  The
-exact inner optimum at the final ratios is what is reported.
+the weighted sum of the per-step minima.  A coarse scan over the box allowed
+by the requirements (``ratio_scan_points`` per axis) picks a start; IPOPT then
+minimises ``J*`` over the two ratios (limited-memory Hessian), the objective
+being the exact inner problem wrapped as a CasADi ``Callback`` whose gradient
+is the envelope theorem's ``dJ*/dg = Σ_k Δt_k ∂P_k/∂g`` at the inner optimum
+(the step function's exact derivative, mapped over the steps), subject to
+the requirements (:func:`~optikit.problems.common.requirement_margins`: both
+axles below their maximum speed and together above the road load at top
+speed, their start-up forces summed for gradeability) and, per driving step,
+the two envelopes covering the demand (so some mode is feasible).  ``J*`` is
+piecewise smooth (modes switch at isolated ratios), so IPOPT may stop at an
+acceptable point; the result is kept only if the exact ``J*`` there is no
+worse than the best scan point.  (A joint NLP over the ratios and all the
+per-step shares, modes fixed, was tried first: on 600 steps IPOPT needed over
+200 s and did not converge on the kinks, so it was dropped.)
 
 *Split map.*  The per-step optimum is a function of the step; the forward
 simulator needs a controller: a :class:`~optikit.controllers.SplitMap` over
@@ -83,8 +88,7 @@ key                        default   meaning
 ``map_force_points``       25        force breakpoints of the derived split map
 ``map_speed_points``       18        speed breakpoints of the derived split map
 ``compare``                true      compute the comparison variants
-``nlp_smooth_eps``         0.01      smoothing of the ratio NLP's model (relative)
-``max_outer_iterations``   6         NLP / exact-inner alternations
+``max_outer_iterations``   6         IPOPT iterations on the ratios / 10
 =========================  ========  ===============================================
 """
 
@@ -126,7 +130,6 @@ STUDY_KEYS = {
     "map_force_points": (int, 25, lambda v: 2 <= v <= 200, "an integer in [2, 200]"),
     "map_speed_points": (int, 18, lambda v: 2 <= v <= 200, "an integer in [2, 200]"),
     "compare": (bool, True, None, "true or false"),
-    "nlp_smooth_eps": (float, 0.01, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]"),
     "max_outer_iterations": (int, 6, lambda v: 1 <= v <= 50, "an integer in [1, 50]"),
     "jit": (bool, True, None, "true or false"),
 }
@@ -688,73 +691,165 @@ def _axles(problem: Problem, g_f, g_r, s_f=1.0, s_r=1.0):
     return [(problem.front_motor.scaled(s_f), g_f), (problem.rear_motor.scaled(s_r), g_r)]
 
 
-def _ratio_nlp(problem: Problem, preps, splits, weights, req: Requirements, p_base: dict, g0, bounds,
-               smooth_eps: float):
-    """IPOPT over (g_f, g_r, shares of the 'both' traction steps) with modes and braking shares fixed.
+class _OuterObjective(ca.Callback):
+    """``J*(g_f, g_r)`` for IPOPT: the exact inner optimum, with its envelope-theorem gradient."""
 
-    Returns (g_f, g_r, stats).
+    def __init__(self, fn, name: str = "J_star"):
+        ca.Callback.__init__(self)
+        self.fn = fn
+        self._jac = None
+        self.construct(name, {"enable_fd": False})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(2, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        return [self.fn(np.asarray(arg[0]).ravel())[0]]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jac = _OuterGradient(self.fn, name, opts)
+        return self._jac
+
+
+class _OuterGradient(ca.Callback):
+    def __init__(self, fn, name, opts):
+        ca.Callback.__init__(self)
+        self.fn = fn
+        self.construct(name, {**opts, "enable_fd": False})
+
+    def get_n_in(self):
+        return 2
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(2, 1) if i == 0 else ca.Sparsity.dense(1, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, 2)
+
+    def eval(self, arg):
+        return [ca.DM(self.fn(np.asarray(arg[0]).ravel())[1]).T]
+
+
+@functools.lru_cache(maxsize=8)
+def _dpower_dp(step: ca.Function, n: int) -> ca.Function:
+    """``Σ_k Δt_k ∂P_batt,k/∂p`` over n steps (controls and SoC held)."""
+    soc, data, ctrl, p = step.sx_in()
+    _, y = step(soc, data, ctrl, p)
+    g = ca.jacobian(y[_I_P], p) * data[3]
+    f = ca.Function("dPdp", [soc, data, ctrl, p], [g])
+    return f.map("steps", "serial", n, [3], [0])
+
+
+def envelope_gradient(model: BackwardModel, prep, sp: CycleSplit, names=("front_gear_ratio", "gear_ratio")):
+    """Derivative of the cycle's optimal energy with respect to parameters, at the inner optimum. [J/unit]
+
+    The envelope theorem: with the optimal (mode, share) of each step held,
+    ``dE*/dθ = Σ_k Δt_k ∂P_k/∂θ`` wherever the inner optimum is interior or on
+    a bound that does not move with θ.
     """
-    model = BackwardModel(problem, smooth_eps=smooth_eps)
-    gf = ca.MX.sym("g_f")
-    gr = ca.MX.sym("g_r")
-    p0 = model.parameter_vector(p_base)
-    names = model.param_names
-    p = ca.vertcat(*[gf if nm == "front_gear_ratio" else gr if nm == "gear_ratio" else ca.DM(p0[i])
-                     for i, nm in enumerate(names)])
-    w = np.asarray(weights, float)
-    xs, x0, lbx, ubx = [gf, gr], [g0[0], g0[1]], [bounds[0][0], bounds[1][0]], [bounds[0][1], bounds[1][1]]
-    obj = 0.0
-    cons, lbg = [], []
-    t_scale = max(problem.front_motor.max_torque_nm, problem.rear_motor.max_torque_nm)
-    for prep, sp, wc in zip(preps, splits, w):
-        n = prep.n_steps
+    f = _dpower_dp(model.step_function, prep.n_steps)
+    soc = ca.DM(_soc_start(model, sp.Y)).T
+    g = np.asarray(f(soc, prep.data_dm, ca.DM(sp.ctrl), ca.DM(sp.p))).ravel()
+    return np.array([g[model.param_names.index(n)] for n in names])
+
+
+def _cycle_constraints(problem: Problem, preps, gf, gr, scale: float):
+    """Closed-form per-step conditions on the ratios (CasADi): some mode feasible at every step.
+
+    For each driving step the two envelopes together must cover the demand
+    (the proportional share is then feasible), and every motor stays below its
+    maximum speed at the cycle's top speed (idle motors included, as they may
+    keep spinning).  Scaled: forces / 10 kN, speeds / 100 rad/s.
+    """
+    model = BackwardModel(problem)
+    pt = problem.powertrain
+    r_w, eta = problem.truck.wheel_radius_m, pt.gearbox_efficiency
+    fm, rm = problem.front_motor.scaled(scale), problem.rear_motor.scaled(scale)
+    p0 = model.parameter_vector({"torque_scale": scale, "front_torque_scale": scale})
+    cons = []
+    v_max = 0.0
+    for prep in preps:
         data = prep.data
-        idx = np.flatnonzero((sp.mode == MODE_BOTH) & (sp.f_req_n > 0))
-        share_const = sp.ctrl[1].copy()
-        share_const[idx] = 0.0
-        if idx.size:
-            s = ca.MX.sym("u", idx.size)
-            M = ca.DM.zeros(n, idx.size)
-            for jj, ii in enumerate(idx):
-                M[int(ii), jj] = 1.0
-            share = ca.DM(share_const) + ca.mtimes(M, s)
-            xs.append(s)
-            x0 += list(sp.ctrl[1][idx])
-            lbx += [0.0] * idx.size
-            ubx += [1.0] * idx.size
-        else:
-            share = ca.DM(share_const)
-        ctrl = ca.vertcat(ca.DM(sp.ctrl[0]).T, share.T, ca.DM(sp.ctrl[2]).T, ca.DM(sp.ctrl[3]).T,
-                          ca.DM(sp.ctrl[4]).T)
-        soc = ca.DM(_soc_start(model, sp.Y)).T
-        F = model.step_function.map("steps", "serial", n, [3], [])
-        _, Y = F(soc, prep.data_dm, ctrl, p)
-        e = ca.mtimes(Y[_I_P, :], ca.DM(data[3]))
-        obj = obj + wc * e / sp.distance_m / J_PER_M_PER_KWH_PER_KM
-        mv = np.flatnonzero(data[4] > 0)
-        if mv.size:
-            cons.append(Y[_I_MARGIN, mv].T / t_scale)
-            cons.append(Y[_I_OSPD, mv].T / 100.0)
-            lbg += [0.0] * (2 * mv.size)
-    obj = obj / w.sum()
-    marg = requirement_margins(problem, req, _axles(problem, gf, gr, p_base.get("front_torque_scale", 1.0),
-                                                   p_base.get("torque_scale", 1.0)))
-    for k in ("top_speed_overspeed_rad_s", "top_speed_force_n", "gradeability_force_n"):
-        scale = 100.0 if k.endswith("rad_s") else 1e4
-        cons.append(marg[k] / scale)
-        lbg.append(0.0)
-    x = ca.vertcat(*xs)
+        f_req = demanded_force_n(model, data, p0)
+        v_max = max(v_max, float(np.max(data[0] * (data[4] > 0), initial=0.0)))
+        idx = np.flatnonzero(f_req > 0)
+        if idx.size == 0:
+            continue
+        v = ca.DM(data[0][idx])
+        env = 0.0
+        for m, g in ((fm, gf), (rm, gr)):
+            w = v * g / r_w
+            env = env + motor_c.max_torque_nm(m, w) * g * eta / r_w
+        cons.append((env - ca.DM(f_req[idx])) / 1e4)
+    for m, g in ((fm, gf), (rm, gr)):
+        cons.append((m.max_speed_rad_s - v_max * g / r_w) / 100.0)
+    return ca.vertcat(*cons)
+
+
+def _ratio_nlp(problem: Problem, preps, weights, req: Requirements, g0, bounds, inner, scale: float,
+               max_iter: int = 40):
+    """IPOPT over (g_f, g_r): objective the exact inner optimum J*(g) with its envelope gradient.
+
+    ``inner(gf, gr)`` returns (splits, J); the Callback caches the last point.
+    Limited-memory Hessian; constraints: the requirements and
+    :func:`_cycle_constraints`.  Returns (g_f, g_r, stats, history).
+    """
+    model = BackwardModel(problem)
+    w = np.asarray(weights, float)
+    cache = {}
+    history = []
+
+    def fn(x):
+        key = (round(float(x[0]), 12), round(float(x[1]), 12))
+        if key not in cache:
+            sps, J = inner(float(x[0]), float(x[1]))
+            grad = np.zeros(2)
+            for prep, sp, wc in zip(preps, sps, w):
+                grad += wc * envelope_gradient(model, prep, sp) / sp.distance_m / J_PER_M_PER_KWH_PER_KM
+            grad /= w.sum()
+            feasible = all(s.feasible.all() for s in sps)
+            cache.clear()
+            cache[key] = (J, grad)
+            history.append({"front_gear_ratio": key[0], "rear_gear_ratio": key[1], "kwh_per_km": J,
+                            "feasible": feasible})
+        return cache[key]
+
+    obj = _OuterObjective(fn)
+    x = ca.MX.sym("g", 2)
+    gf, gr = x[0], x[1]
+    marg = requirement_margins(problem, req, _axles(problem, gf, gr, scale, scale))
+    cons = [marg["top_speed_overspeed_rad_s"] / 100.0, marg["top_speed_force_n"] / 1e4,
+            marg["gradeability_force_n"] / 1e4, _cycle_constraints(problem, preps, gf, gr, scale)]
     g = ca.vertcat(*cons)
-    solver = ca.nlpsol("ratio_nlp", "ipopt", {"x": x, "f": obj, "g": g},
-                       {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 200, "ipopt.tol": 1e-9,
-                        "ipopt.sb": "yes"})
-    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=np.inf)
+    solver = ca.nlpsol("ratio_nlp", "ipopt", {"x": x, "f": obj(x), "g": g},
+                       {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
+                        "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 2,
+                        "ipopt.acceptable_obj_change_tol": 1e-8, "ipopt.sb": "yes",
+                        "ipopt.hessian_approximation": "limited-memory",
+                        "ipopt.limited_memory_max_history": 6})
+    sol = solver(x0=list(g0), lbx=[bounds[0][0], bounds[1][0]], ubx=[bounds[0][1], bounds[1][1]], lbg=0.0,
+                 ubg=np.inf)
     st = solver.stats()
     xv = np.asarray(sol["x"]).ravel()
     stats = {"return_status": st.get("return_status"), "iterations": st.get("iter_count"),
              "success": bool(st.get("success")), "objective_kwh_per_km": float(sol["f"]),
-             "n_variables": int(x.numel()), "n_constraints": int(g.numel())}
-    return float(xv[0]), float(xv[1]), stats
+             "inner_evaluations": len(history)}
+    return float(xv[0]), float(xv[1]), stats, history
 
 
 # ----------------------------------------------------------------------------
@@ -787,7 +882,7 @@ def _infeasible_step_message(sp: CycleSplit, problem: Problem) -> str:
 
 
 def optimise_split(problem: Problem, cycles, weights, req: Requirements, *, optimise_ratios: bool = False,
-                   scale: float = 1.0, grid_points: int = 101, scan_points: int = 5, smooth_eps: float = 0.01,
+                   scale: float = 1.0, grid_points: int = 101, scan_points: int = 5,
                    max_outer: int = 6, jit: bool = True, keep_candidates: bool = True) -> SplitSolution:
     """The per-step optimal split, with the ratios fixed or optimised (see the module doc).
 
@@ -852,26 +947,27 @@ def optimise_split(problem: Problem, cycles, weights, req: Requirements, *, opti
                                  "no scanned front/rear ratios drive every step of the cycle(s) within the motors' "
                                  "envelopes", {}, stats, scan)
         gf, gr, J, sps = best
-        nlp_stats = []
-        for _ in range(max_outer):
-            try:
-                gf_n, gr_n, st = _ratio_nlp(problem, preps, sps, weights, req, base, (gf, gr), lim, smooth_eps)
-            except RuntimeError as exc:  # a CasADi evaluation error: keep the scan point
-                nlp_stats.append({"return_status": f"error: {exc}"})
-                break
-            nlp_stats.append(st)
-            if binding_requirement(margins_at(gf_n, gr_n)) is not None:
-                break
+        stats["scan_best"] = {"front_gear_ratio": gf, "rear_gear_ratio": gr, "kwh_per_km": J}
+        try:
+            gf_n, gr_n, st, hist = _ratio_nlp(problem, preps, weights, req, (gf, gr), lim, inner, scale,
+                                              max_iter=max_outer * 10)
+        except RuntimeError as exc:  # a CasADi/IPOPT error: keep the scan point, say so
+            st, hist = {"return_status": f"error: {exc}".splitlines()[0]}, []
+            gf_n, gr_n = gf, gr
+        stats["nlp"] = st
+        stats["nlp_history"] = hist
+        if not st.get("success", False):
+            status = "iteration-limit" if st.get("return_status") == "Maximum_Iterations_Exceeded" else "failed"
+            m = margins_at(gf_n, gr_n)
+            return SplitSolution(problem, {"front_gear_ratio": gf_n, "gear_ratio": gr_n}, [], math.nan, status,
+                                 None, f"IPOPT on the ratios stopped: {st.get('return_status')} (best scan point "
+                                 f"front {gf:.4f}, rear {gr:.4f})", m, stats, scan)
+        if binding_requirement(margins_at(gf_n, gr_n)) is None:
             sps_n, J_n = inner(gf_n, gr_n)
-            ok = all(s.feasible.all() for s in sps_n)
-            st["exact_kwh_per_km"] = J_n
-            if not ok or J_n >= J - 1e-9:
-                break
-            moved = max(abs(gf_n - gf), abs(gr_n - gr))
-            gf, gr, J, sps = gf_n, gr_n, J_n, sps_n
-            if moved < 1e-4:
-                break
-        stats["nlp"] = nlp_stats
+            if all(s.feasible.all() for s in sps_n) and J_n <= J:
+                gf, gr, J = gf_n, gr_n, J_n
+            else:
+                stats["nlp"]["kept_scan_point"] = True
     else:
         gf, gr = gf0, gr0
     p = _pvec(model, base, front_gear_ratio=gf, gear_ratio=gr)
@@ -985,7 +1081,7 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
         problem = with_powertrain(problem, decouple_idle_motor=o["decouple_idle_motor"])
     sol = optimise_split(problem, cycles, weights, req, optimise_ratios=o["optimise_ratios"],
                          grid_points=o["share_grid_points"], scan_points=o["ratio_scan_points"],
-                         smooth_eps=o["nlp_smooth_eps"], max_outer=o["max_outer_iterations"], jit=o["jit"])
+                         max_outer=o["max_outer_iterations"], jit=o["jit"])
     t_opt = time.perf_counter() - t0
     pt = problem.powertrain
     design = {"front_gear_ratio": sol.params.get("front_gear_ratio"), "rear_gear_ratio": sol.params.get("gear_ratio"),

@@ -63,8 +63,8 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
-from optikit.config import SECTION_CLASSES, Inverter, Motor, Problem, field_info, from_mapping, load_problem
-from optikit.config import problem_from_dict
+from optikit.config import (SECTION_CLASSES, Inverter, Motor, Problem, field_info, from_mapping, load_problem,
+                            problem_from_dict)
 from optikit.errors import ConfigError, InputError, SimulationError, did_you_mean
 from optikit.sweep.progress import Progress
 from optikit.sweep.spec import CycleSpec, SweepSpec, canonical_value, design_points, load_sweep
@@ -82,11 +82,9 @@ __all__ = [
     "META_COLUMNS",
 ]
 
-log = logging.getLogger(__name__)
-
 #: Columns every row has, besides the inputs (named after the parameters) and the outputs.
-META_COLUMNS = ("point_id", "point", "cycle", "action", "status", "error", "model_s", "point_s", "worker",
-                "host", "pid", "finished_at")
+META_COLUMNS = ("point_id", "point", "cycle", "action", "status", "error", "model_s", "model_cpu_s", "point_s",
+                "worker", "host", "pid", "finished_at")
 
 #: Largest batch per action when the sweep does not set ``batch_size``.
 MAX_BATCH = {"simulate": 32, "validate": 8, "optimise": 2}
@@ -448,8 +446,8 @@ def _action_optimise(problem: Problem, cycles, **options):
 _ACTIONS = {"simulate": _action_simulate, "validate": _action_validate, "optimise": _action_optimise}
 
 
-def _check_action(action: str, options: dict, source: str | None) -> None:
-    """The action's function exists here and takes these options."""
+def _check_action(action: str, options: dict, source: str | None, base: Problem | None = None) -> None:
+    """The action's function exists here, takes these options, and the base problem has what it needs."""
     if action == "simulate":
         if options:
             raise ConfigError(f"section '[options]': action 'simulate' takes no options, got "
@@ -463,6 +461,13 @@ def _check_action(action: str, options: dict, source: str | None) -> None:
                           source) from None
     if "write" in options:
         raise ConfigError("field 'options.write': a sweep stores its own results; write is always false", source)
+    if action == "optimise" and base is not None:
+        try:
+            from optikit.problems.common import study_kind
+        except ImportError:  # pragma: no cover - an installation without the studies
+            study_kind = None
+        if study_kind is not None:
+            study_kind(base)  # ConfigError naming the base problem when [study] kind is missing or unknown
     sig = inspect.signature(fn)
     names = [n for n, p in sig.parameters.items() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)][2:]
     if any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values()):
@@ -576,7 +581,7 @@ def _run_point(task: dict, point: tuple) -> dict:
     point_id, index, cycle_key, values = point
     t0 = time.perf_counter()
     row = {"point_id": point_id, "point": index, "cycle": cycle_key, **values, "action": task["action_name"]}
-    model_s = float("nan")
+    model_s = model_cpu_s = float("nan")
     try:
         problem = build_problem(task["base"], task["params"], values, task["source"])
         sources = task["cycles"]
@@ -588,14 +593,15 @@ def _run_point(task: dict, point: tuple) -> dict:
             arg = cycles
         else:
             arg = sources[cycle_key].for_problem(problem)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         res = action(problem, arg, **task["options"]) if task["options"] else action(problem, arg)
-        model_s = time.perf_counter() - t1
+        model_s, model_cpu_s = time.perf_counter() - t1, time.process_time() - c1
         status, outs = outputs_of(res)
         row.update(status=status, error=None, **outs)
     except Exception as exc:  # noqa: BLE001 - a failing point is a row, never the end of the sweep
         row.update(status="error", error=_error_text(exc))
     row["model_s"] = model_s
+    row["model_cpu_s"] = model_cpu_s
     row["point_s"] = time.perf_counter() - t0
     return row
 
@@ -905,7 +911,7 @@ def plan_sweep(spec: SweepSpec | str | Path, *, results_dir: str | Path | None =
     params = [_resolve(p.name, base, src) for p in spec.parameters]
     opts = dict(spec.options if options is None else options)
     if action is None:
-        _check_action(spec.action, opts, src)
+        _check_action(spec.action, opts, src, base)
         fn = _ACTIONS[spec.action]
     else:
         fn = action
@@ -1036,6 +1042,25 @@ class SweepResult:
 # Execution
 # --------------------------------------------------------------------------
 
+def _probe_scheduler(address: str, timeout_s: float) -> None:
+    """A plain TCP connection to the scheduler's host and port, so that a wrong address fails fast and cleanly."""
+    from distributed.comm import parse_address, parse_host_port
+
+    try:
+        proto, loc = parse_address(address)
+        if proto not in ("tcp", "tls", "ws", "wss"):
+            return  # inproc://, ucx://: left to Dask
+        host, port = parse_host_port(loc, 8786)
+    except (ValueError, TypeError):
+        raise InputError(f"'{address}' is not a scheduler address like tcp://HOST:8786", "--scheduler") from None
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        reason = str(exc) or type(exc).__name__
+        raise InputError(f"no Dask scheduler answered at '{address}' within {timeout_s:g} s ({reason}); start one "
+                         f"with 'dask scheduler' and workers with 'dask worker {address}'", "--scheduler") from None
+
+
 def _connect(scheduler: str | None, workers: int | None, timeout_s: float):
     """A Dask client (and the local cluster it owns, if any); raises InputError when unreachable."""
     try:
@@ -1044,12 +1069,18 @@ def _connect(scheduler: str | None, workers: int | None, timeout_s: float):
         raise InputError("dask.distributed is not installed: pip install 'optikit[dist]', or run with --serial",
                          "--scheduler" if scheduler else "--workers") from None
     if scheduler:
+        _probe_scheduler(scheduler, timeout_s)
+        client = Client.__new__(Client)  # keep a handle, to close a half-made client (else __del__ hangs)
         try:
-            client = Client(scheduler, timeout=f"{timeout_s}s", set_as_default=False)
-        except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError for a bad address
-            raise InputError(f"no Dask scheduler answered at '{scheduler}' within {timeout_s:g} s "
-                             f"({type(exc).__name__}); start one with 'dask scheduler' and workers with "
-                             f"'dask worker {scheduler}'", "--scheduler") from None
+            client.__init__(scheduler, timeout=f"{timeout_s}s", set_as_default=False)
+        except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError: something else listens there
+            try:
+                client.close(timeout=1)
+            except Exception:  # noqa: BLE001
+                pass
+            raise InputError(f"'{scheduler}' accepts connections but no Dask scheduler answered within "
+                             f"{timeout_s:g} s ({_error_text(exc)[:80]}); check the address and port of "
+                             f"'dask scheduler'", "--scheduler") from None
         try:
             client.wait_for_workers(1, timeout=timeout_s)
         except Exception:  # noqa: BLE001 - TimeoutError
@@ -1070,10 +1101,16 @@ def _connect(scheduler: str | None, workers: int | None, timeout_s: float):
             raise InputError(f"worker(s) {', '.join(bad)} of '{scheduler}' run another optikit version than "
                              f"{optikit.__version__}", "--scheduler")
         return client, None, len(info)
+    import dask
+
     n = workers or max(1, os.cpu_count() or 1)
-    # the scheduler always runs an HTTP server (health, metrics): on a free port, never a clash on 8787
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           host="127.0.0.1", silence_logs=logging.ERROR)
+    # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which pins glibc's mmap threshold: every
+    # per-step output matrix of the model is then mmap'd and unmapped, +50 % model time per point measured
+    # (benchmarks/bench_sweep.py).  Our workers live for one sweep: leave malloc at its defaults.
+    # The scheduler always runs an HTTP server (health, metrics): on a free port, never a clash on 8787.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
+                               host="127.0.0.1", silence_logs=logging.ERROR)
     client = Client(cluster, set_as_default=False)
     return client, cluster, n
 
@@ -1109,7 +1146,7 @@ def _killed_row(plan, p: Point) -> dict:
     return {"point_id": p.point_id, "point": p.index, "cycle": p.cycle, **p.values, "action": plan.action_name,
             "status": "error",
             "error": "KilledWorker: the worker process died while running this point alone, on every retry",
-            "model_s": float("nan"), "point_s": float("nan"), "worker": None, "host": None, "pid": None,
+            "model_s": float("nan"), "model_cpu_s": float("nan"), "point_s": float("nan"), "worker": None, "host": None, "pid": None,
             "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")}
 
 
@@ -1360,8 +1397,10 @@ def sweep(spec: SweepSpec | str | Path, **kwargs) -> pd.DataFrame:
     pandas.DataFrame
         One row per point: the point id and index, the cycle, the inputs (one
         column per parameter, named as in the sweep file), ``action``,
-        ``status``, ``error``, the outputs, ``model_s`` and ``point_s``
-        (timings, [s]) and the worker that ran it.  ``df.attrs`` holds the
+        ``status``, ``error``, the outputs, the timings ``model_s`` (the
+        action's wall time), ``model_cpu_s`` (its CPU time: far below
+        ``model_s`` means the CPUs were shared) and ``point_s`` (the whole
+        point), all in [s], and the worker that ran it.  ``df.attrs`` holds the
         sweep's name, status and results folder.
     """
     return run_sweep(spec, **kwargs).to_pandas()

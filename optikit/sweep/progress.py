@@ -64,6 +64,7 @@ class Progress:
         self.width = int(width)
         self.t0 = time.perf_counter()
         self._last_line = -1e9
+        self._width_drawn = 0
         self._closed = False
         try:
             self.tty = bool(self.stream.isatty())
@@ -119,7 +120,7 @@ class Progress:
         if not self.enabled:
             return
         if self.tty:
-            self.stream.write("\r" + self.text() + "\n")
+            self.stream.write("\r" + self._padded() + "\n")
         else:
             self.stream.write(self.text() + "\n")
         if message:
@@ -130,7 +131,7 @@ class Progress:
         if not self.enabled or self._closed:
             return
         if self.tty:
-            self.stream.write("\r" + self.text())
+            self.stream.write("\r" + self._padded())
             self.stream.flush()
             return
         now = time.perf_counter()
@@ -138,6 +139,13 @@ class Progress:
             self._last_line = now
             self.stream.write(self.text() + "\n")
             self.stream.flush()
+
+    def _padded(self) -> str:
+        """The line, padded to cover a longer previous one on a terminal."""
+        text = self.text()
+        out = text.ljust(self._width_drawn)
+        self._width_drawn = len(text)
+        return out
 
     def __enter__(self) -> "Progress":
         return self.start()

@@ -20,8 +20,8 @@ run at each point::
 
     [options]                           # keyword arguments of the action (validate, optimise)
 
-Parameters may also be given as an array of tables, ``[[parameters]]`` with a
-``name`` key.  A parameter is ``section.field`` for the sections ``truck``,
+Parameters may also be given unquoted (``[parameters.truck.mass_kg]``, nested
+tables) or as an array of tables, ``[[parameters]]`` with a ``name`` key.  A parameter is ``section.field`` for the sections ``truck``,
 ``battery`` and ``powertrain`` (``truck.base`` / ``battery.base`` swap the
 parameter set), or ``motors.<set>.<field>`` / ``inverters.<set>.<field>``.
 Exactly one of ``values`` (a list), ``grid`` (``lo``, ``hi``, ``n`` evenly
@@ -396,11 +396,23 @@ def sweep_from_dict(data: dict, source: str | None = None, base_dir: str | Path 
                 raise ConfigError(f"field 'parameters[{i}]': missing 'name' (like 'truck.mass_kg')", source)
             items.append((t["name"], t, f"parameters[{i}]"))
     elif isinstance(praw, dict):
-        for pname, t in praw.items():
-            if isinstance(t, dict) and "name" in t:
-                raise ConfigError(f"field 'parameters.{pname}.name': the table key already names the parameter",
-                                  source)
-            items.append((pname, t, f"parameters.{pname}"))
+        # [parameters."truck.mass_kg"] and the unquoted [parameters.truck.mass_kg] (nested tables) both work
+        depth = {"truck": 1, "battery": 1, "powertrain": 1, "motors": 2, "inverters": 2}
+
+        def walk(prefix: str, table: dict, levels: int) -> None:
+            for key, t in table.items():
+                pname = f"{prefix}.{key}" if prefix else key
+                nest = depth.get(key, 0) if not prefix else levels
+                if nest and isinstance(t, dict) and t and not any(k in t for k in PARAM_KEYS) \
+                        and all(isinstance(v, dict) for v in t.values()):
+                    walk(pname, t, nest - 1)
+                    continue
+                if isinstance(t, dict) and "name" in t:
+                    raise ConfigError(f"field 'parameters.{pname}.name': the table key already names the "
+                                      f"parameter", source)
+                items.append((pname, t, f"parameters.{pname}"))
+
+        walk("", praw, 0)
     else:
         raise ConfigError(f"section '[parameters]' must be tables or an array of tables, got {praw!r}", source)
     if not items:

@@ -156,3 +156,8 @@ def test_missing_file(tmp_path, capsys):
     rc = main(["fit-losses", str(tmp_path / "nope.csv")])
     err = capsys.readouterr().err
     assert rc == 2 and "file does not exist" in err
+
+
+def test_lsq_options_with_pso_rejected(tmp_path, capsys, good_rows):
+    text = "\n".join([HEADER, *good_rows]) + "\n"
+    _bad(tmp_path, capsys, text, "--polish apply to --method lsq", extra=("--method", "pso", "--polish", "rms"))

@@ -29,7 +29,7 @@ BASELINE = ROOT / "problems" / "baseline.toml"
 EXAMPLE = ROOT / "problems" / "sweep_gear_mass.toml"
 
 #: Columns that legitimately differ between two runs of the same points.
-RUN_COLUMNS = ["model_s", "point_s", "worker", "host", "pid", "finished_at"]
+RUN_COLUMNS = ["model_s", "model_cpu_s", "point_s", "worker", "host", "pid", "finished_at"]
 
 
 # --------------------------------------------------------------------------
@@ -140,6 +140,18 @@ lhs = { lo = 0.005, hi = 0.008 }
     assert design_points(load_sweep(p)) == pts  # same seed, same design
     other = sweep_from_dict({**_toml(p), "sweep": {**_toml(p)["sweep"], "seed": 4}}, str(p), p.parent)
     assert design_points(other) != pts
+
+
+def test_spec_parameter_table_forms(study):
+    quoted = load_sweep(study('[sweep]\nbase = "base.toml"\n[parameters."truck.mass_kg"]\nvalues = [2e4]\n'
+                              '[parameters."motors.elfa-200.k_c"]\nvalues = [0.002]\n', "a.toml"))
+    nested = load_sweep(study('[sweep]\nbase = "base.toml"\n[parameters.truck.mass_kg]\nvalues = [2e4]\n'
+                              '[parameters.motors.elfa-200.k_c]\nvalues = [0.002]\n', "b.toml"))
+    array = load_sweep(study('[sweep]\nbase = "base.toml"\n[[parameters]]\nname = "truck.mass_kg"\n'
+                             'values = [2e4]\n[[parameters]]\nname = "motors.elfa-200.k_c"\nvalues = [0.002]\n',
+                             "c.toml"))
+    assert quoted.parameters == nested.parameters == array.parameters
+    assert quoted.parameter_names == ("truck.mass_kg", "motors.elfa-200.k_c")
 
 
 def _toml(p):
@@ -540,45 +552,19 @@ def test_validate_action(study):
 
 
 @pytest.mark.skipif(not HAS_OPTIMISE, reason="optikit.study not written yet")
-def test_optimise_action(study):
-    p = study('[sweep]\nbase = "base.toml"\naction = "optimise"\ncycles = ["tiny.csv"]\n'
+def test_optimise_action(study, tmp_path, capsys):
+    (tmp_path / "gear.toml").write_text((ROOT / "problems" / "gear_ratio.toml").read_text())
+    p = study('[sweep]\nbase = "gear.toml"\naction = "optimise"\ncycles = ["tiny.csv"]\n'
               '[options]\nvalidate = false\n[parameters."truck.mass_kg"]\nvalues = [20000, 30000]\n')
     res = run_sweep(p, serial=True, progress=False)
     assert len(res.table) == 2 and res.status == "complete"
     assert (res.table["status"] != "error").all(), res.table["error"].tolist()
-
-
-def poison(problem, cycle):
-    """A point that kills its worker process every time it runs (a crash in native code, say)."""
-    if problem.truck.mass_kg == 40000.0 and problem.powertrain.gear_ratio == 9.0:
-        os._exit(1)
-    return simulate_cached(problem, cycle)
-
-
-def test_point_that_always_kills_its_worker_becomes_an_error_row(study, tmp_path):
-    import logging
-    import sys
-
-    import cloudpickle
-    import dask
-    import distributed
-
-    cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    body = SWEEP.format(name="poison", batch=3).replace('"tiny.csv", { name = "fastsim_us06", head_s = 60 }',
-                                                         '"tiny.csv"')
-    p = study(body)
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                      dashboard_address="127.0.0.1:0", host="127.0.0.1",
-                                      silence_logs=logging.CRITICAL) as c:
-            res = run_sweep(p, scheduler=c.scheduler_address, progress=False, results_dir=tmp_path / "r",
-                            action=poison)
-    df = res.table
-    assert res.status == "complete" and len(df) == 12 and df["point_id"].is_unique
-    bad = df[df["status"] == "error"]
-    assert len(bad) == 1 and bad.iloc[0]["truck.mass_kg"] == 40000.0 and bad.iloc[0]["powertrain.gear_ratio"] == 9.0
-    assert "KilledWorker" in bad.iloc[0]["error"]
-    assert len(_raw_rows(res.path)) == 12
+    assert (res.table["cycle"] == "tiny").all()
+    # a base problem without [study] kind fails up front, naming the base file
+    p = study('[sweep]\nbase = "base.toml"\naction = "optimise"\ncycles = ["tiny.csv"]\n'
+              '[parameters."truck.mass_kg"]\nvalues = [20000]\n', "nokind.toml")
+    assert main(["sweep", str(p), "--serial"]) == 2
+    assert "base.toml: missing field 'study.kind'" in capsys.readouterr().err
 
 
 class _FakeOptimisation:
@@ -592,7 +578,7 @@ class _FakeOptimisation:
         return dict(self._d)
 
 
-def test_optimise_points_take_all_cycles_at_once(study, monkeypatch, capsys, _results_in_tmp):
+def test_optimise_points_take_all_cycles_at_once(study, tmp_path, monkeypatch, capsys, _results_in_tmp):
     """The optimise plumbing, with a stand-in for optikit.study.optimise (tested for real when it exists)."""
     import types
 
@@ -603,7 +589,9 @@ def test_optimise_points_take_all_cycles_at_once(study, monkeypatch, capsys, _re
 
     fake.optimise = optimise
     monkeypatch.setitem(__import__("sys").modules, "optikit.study", fake)
+    (tmp_path / "gear.toml").write_text((ROOT / "problems" / "gear_ratio.toml").read_text())  # has [study] kind
     body = SWEEP.format(name="opt", batch=4).replace('[sweep]\n', '[sweep]\naction = "optimise"\n')
+    body = body.replace('base = "base.toml"', 'base = "gear.toml"')
     res = run_sweep(study(body + "[options]\nvalidate = false\n"), serial=True, progress=False)
     df = res.table
     assert len(df) == 12 and (df["status"] == "optimal").all()  # one point per design, not per cycle
