@@ -97,13 +97,18 @@ def cycle_kind(path: str | Path) -> str:
     Raises
     ------
     CycleError
-        Unreadable file, or a header with neither (or both) of ``time_s`` and
-        ``distance_m``.
+        Unreadable file, or a header with both ``time_s`` and ``distance_m``.
+        A header with neither is read as time-based, whose reader names the
+        problem.
     """
     p = Path(path)
     label = str(path)
+    if not p.exists():
+        raise CycleError("file does not exist", label)
+    if p.is_dir():
+        raise CycleError("is a directory, expected a CSV file", label)
     if not p.is_file():
-        raise CycleError("file does not exist" if not p.exists() else "is not a file", label)
+        raise CycleError("is not a regular file", label)
     try:
         with p.open("r", encoding="utf-8-sig") as fh:
             header = ""
@@ -121,11 +126,9 @@ def cycle_kind(path: str | Path) -> str:
         return "time"
     if has_s:
         return "distance"
-    raise CycleError(
-        f"header '{header.strip()[:60]}' has neither 'time_s' (time-based cycle) "
-        "nor 'distance_m' (distance-based VECTO profile)",
-        label,
-    )
+    # Neither: let the time-based reader name what is wrong (empty file, wrong
+    # delimiter, unknown or missing columns).
+    return "time"
 
 
 def load_cycle(

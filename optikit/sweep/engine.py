@@ -628,7 +628,9 @@ def _run_batch(task: dict, points: list) -> dict:
 
 
 def _worker_check() -> dict:
+    """Run on every worker before the sweep: its optikit version, and the imports done (CasADi) up front."""
     import optikit
+    import optikit.backward.api  # noqa: F401 - warm-up: CasADi and the model, off the first batch's clock
 
     return {"optikit": optikit.__version__, "pid": os.getpid()}
 
@@ -1105,13 +1107,15 @@ def _connect(scheduler: str | None, workers: int | None, timeout_s: float):
 
     n = workers or max(1, os.cpu_count() or 1)
     # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which pins glibc's mmap threshold: every
-    # per-step output matrix of the model is then mmap'd and unmapped, +50 % model time per point measured
-    # (benchmarks/bench_sweep.py).  Our workers live for one sweep: leave malloc at its defaults.
+    # per-step output matrix of the model is then mmap'd and unmapped: 19-22 ms instead of 12 ms per point on
+    # the urban-delivery cycle, measured on the development VM.  Our workers live for one sweep: leave malloc
+    # at its defaults.
     # The scheduler always runs an HTTP server (health, metrics): on a free port, never a clash on 8787.
     with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                                host="127.0.0.1", silence_logs=logging.ERROR)
     client = Client(cluster, set_as_default=False)
+    client.run(_worker_check)
     return client, cluster, n
 
 

@@ -103,7 +103,7 @@ def test_missing_file_and_bad_header(tmp_path):
         load_cycle(str(tmp_path / "nope.csv"))
     bad = tmp_path / "bad.csv"
     bad.write_text("t,v\n0,0\n1,1\n", encoding="utf-8")
-    with pytest.raises(CycleError, match="neither 'time_s'.*nor 'distance_m'"):
+    with pytest.raises(CycleError, match="unknown column 't'"):
         load_cycle(bad)
     with pytest.raises(CycleError, match="needs a distance-based profile"):
         profile_stats("fastsim_udds")

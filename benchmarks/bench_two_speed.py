@@ -1,0 +1,94 @@
+"""Two-speed joint solve against the exhaustive (r1, r2) grid × exact gear DP, on one cycle in one run.
+
+Work compared: the two ratios and the gear at every step of the thesis truck
+(problems/two_speed.toml: elfa-200, 25 t, 5 kJ + lost regeneration per shift,
+2 s minimum in gear) on the VECTO (2015) urban-delivery mission (3 209 steps).
+
+* **joint** — :func:`optikit.problems.two_speed.joint_solve`: coarse scan,
+  exact compass search on V(r1, r2), IPOPT polish with the gears fixed,
+  alternating with the DP, final compass certificate; timed together with the
+  per-step ratio intervals it needs for IPOPT's bounds.
+* **exhaustive** — :func:`optikit.problems.two_speed.exhaustive`: every pair
+  (r1 >= r2) of a grid of step ``--step`` (default 0.01, the gear-ratio
+  certificate's resolution) over the requirement box, the exact DP at each.
+
+Both use the same compiled model step and the same compiled DP (batched for
+the exhaustive scan), each with a fresh per-ratio cost cache; compiling them
+(CasADi JIT, once per process) and loading the cycle are done before either is
+timed.  The energy gap is ``J_joint / J_exhaustive - 1`` (negative: the joint
+solve is better than the grid).  The last line is ``ratio: N.Nx`` =
+exhaustive time / joint time.
+
+Usage: ``python benchmarks/bench_two_speed.py [--cycle NAME] [--head SECONDS] [--step 0.01]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+from optikit.backward.api import load_problem_cycle
+from optikit.config import load_problem
+from optikit.problems import two_speed as ts
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _prepare(problem, cycle):
+    o, req, pr1, wcs, ev = ts._setup(problem, [cycle], {})
+    return o, req, pr1, ev
+
+
+def _costs(o, ev):
+    return ts.TwoSpeedCosts(ev, shift_energy_j=o["shift_energy_j"], shift_time_s=o["shift_time_s"],
+                            min_time_in_gear_s=o["min_time_in_gear_s"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycle", default="vecto2015_urban_delivery")
+    ap.add_argument("--head", type=float, default=None, help="use only the first SECONDS of the cycle")
+    ap.add_argument("--step", type=float, default=0.01, help="grid step of the exhaustive scan")
+    args = ap.parse_args()
+    problem = load_problem(os.path.join(HERE, "..", "problems", "two_speed.toml"))
+    problem = problem.replace(study={**problem.study, "validation_cycles": []})
+    cycle = load_problem_cycle(problem, args.cycle)
+    if args.head:
+        cycle = cycle.head(args.head)
+
+    # compile once (shared by both): a throw-away solve on a short head
+    o, req, pr1, ev = _prepare(problem, cycle.head(120))
+    iv = ev.intervals(req.ratio_min, req.ratio_max)
+    ev.set_exempt(iv["reason"] > 0)
+    box = ts.ratio_box(pr1, req)
+    ts.joint_solve(_costs(o, ev), box, iv)
+    ts.exhaustive(_costs(o, ev), box, step=1.0)
+
+    o, req, pr1, ev = _prepare(problem, cycle)
+    box = ts.ratio_box(pr1, req)
+    iv0 = ev.intervals(req.ratio_min, req.ratio_max)  # the unmeetable steps: shared set-up
+    ev.set_exempt(iv0["reason"] > 0)
+    print(f"cycle: {cycle.name}, {ev.n} steps; box r1 {box['r1'][0]:.4f}..{box['r1'][1]:.4f}, "
+          f"r2 {box['r2'][0]:.4f}..{box['r2'][1]:.4f}; unmeetable steps {int((iv0['reason'] > 0).sum())}")
+
+    t0 = time.perf_counter()
+    iv = ev.intervals(req.ratio_min, req.ratio_max)
+    sol = ts.joint_solve(_costs(o, ev), box, iv)
+    t_joint = time.perf_counter() - t0
+    print(f"joint:      r1 {sol.r1:.5f}  r2 {sol.r2:.5f}  {sol.objective_kwh_per_km:.7f} kWh/km  "
+          f"{t_joint:.3f} s  ({sol.counts['dp_evaluations']} DPs, {sol.counts['ratio_cost_rows']} ratio cost rows, "
+          f"{len(sol.nlp)} IPOPT solves)")
+
+    t1 = time.perf_counter()
+    ref = ts.exhaustive(_costs(o, ev), box, step=args.step)
+    t_ex = time.perf_counter() - t1
+    print(f"exhaustive: r1 {ref['r1']:.5f}  r2 {ref['r2']:.5f}  {ref['kwh_per_km']:.7f} kWh/km  {t_ex:.3f} s  "
+          f"({ref['pairs']} pairs at step {args.step:g}, {ref['grid_r1'].size + ref['grid_r2'].size} ratio cost rows)")
+    gap = 100.0 * (sol.objective_kwh_per_km / ref["kwh_per_km"] - 1.0)
+    print(f"energy gap (joint vs exhaustive): {gap:+.5f} %  (target <= 0.1 %)")
+    print(f"ratio: {t_ex / t_joint:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
