@@ -19,7 +19,10 @@ The last line is ``ratio: N.Nx``, the model time per point divided by the
 engine overhead per point on one worker.  The machine may be shared with
 other work: its load average is printed first.
 
-Run: ``python benchmarks/bench_sweep.py [--points N]``.
+Each configuration runs ``--repeat`` times (default 2) and the fastest run
+is shown, the least disturbed by other work on the machine.
+
+Run: ``python benchmarks/bench_sweep.py [--points N] [--repeat K]``.
 """
 
 from __future__ import annotations
@@ -95,21 +98,22 @@ def _run(spec_path: Path, root: Path, **kw):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=240, help="points of the sweep (rounded to a 12-wide grid)")
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each configuration; the fastest is shown")
     args = ap.parse_args()
     n_gear = 12
     n_mass = max(1, round(args.points / n_gear))
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"bench_sweep: {n_gear * n_mass} points (ratio x mass), action simulate on {CYCLE}; "
-          f"{os.cpu_count()} CPU(s), load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+          f"{os.cpu_count()} CPU(s), load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; "
+          f"best of {args.repeat} runs each")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         spec = _write_sweep(tmp, n_gear, n_mass)
         plain = _plain_simulate_s(spec, 20)
-        rows = [
-            _run(spec, tmp / "serial", serial=True),
-            _run(spec, tmp / "w1", workers=1),
-            _run(spec, tmp / "w2", workers=2),
-        ]
+        rows = []
+        for label, kw in (("serial", {"serial": True}), ("w1", {"workers": 1}), ("w2", {"workers": 2})):
+            runs = [_run(spec, tmp / f"{label}-{i}", **kw) for i in range(args.repeat)]
+            rows.append(max(runs, key=lambda r: r["rate"]))  # best of the repeats: least disturbed
     print(f"plain simulate() loop, no engine and no cache: {1e3 * plain:.1f} ms/point "
           f"({1 / plain:.1f} points/s)")
     print()

@@ -14,7 +14,8 @@ Work compared: the two ratios and the gear at every step of the thesis truck
 
 Both use the same compiled model step and the same compiled DP (batched for
 the exhaustive scan), each with a fresh per-ratio cost cache; compiling them
-(CasADi JIT, once per process) and loading the cycle are done before either is
+(CasADi JIT, and the DP's mapped graphs, once per process and cycle length:
+a throw-away run of each) and loading the cycle are done before either is
 timed.  The energy gap is ``J_joint / J_exhaustive - 1`` (negative: the joint
 solve is better than the grid).  The last line is ``ratio: N.Nx`` =
 exhaustive time / joint time.
@@ -57,18 +58,13 @@ def main() -> None:
     if args.head:
         cycle = cycle.head(args.head)
 
-    # compile once (shared by both): a throw-away solve on a short head
-    o, req, pr1, ev = _prepare(problem, cycle.head(120))
-    iv = ev.intervals(req.ratio_min, req.ratio_max)
-    ev.set_exempt(iv["reason"] > 0)
-    box = ts.ratio_box(pr1, req)
-    ts.joint_solve(_costs(o, ev), box, iv)
-    ts.exhaustive(_costs(o, ev), box, step=1.0)
-
     o, req, pr1, ev = _prepare(problem, cycle)
     box = ts.ratio_box(pr1, req)
     iv0 = ev.intervals(req.ratio_min, req.ratio_max)  # the unmeetable steps: shared set-up
     ev.set_exempt(iv0["reason"] > 0)
+    # compile once (shared by both, once per process and cycle length): a throw-away run of each
+    ts.joint_solve(_costs(o, ev), box, iv0)
+    ts.exhaustive(_costs(o, ev), box, step=1.0)
     print(f"cycle: {cycle.name}, {ev.n} steps; box r1 {box['r1'][0]:.4f}..{box['r1'][1]:.4f}, "
           f"r2 {box['r2'][0]:.4f}..{box['r2'][1]:.4f}; unmeetable steps {int((iv0['reason'] > 0).sum())}")
 

@@ -168,6 +168,42 @@ def _chunk_function(K: int, L: int, all_states: bool) -> ca.Function:
     return ca.Function(f.name() + "_c", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), jit_options())
 
 
+@functools.lru_cache(maxsize=64)
+def _runner(K: int, L: int, n_chunks: int, m: int, all_states: bool):
+    """The recursion over ``n_chunks`` chunks for ``m`` sequences, with a reusable buffer.
+
+    Returns (function, buffer, evaluate); inputs V0, c0, c1, s0, s1, blocked.
+    Cached per shape: building the mapped graph costs ~0.1 s, so batch sizes
+    are rounded up to powers of two by the callers.
+    """
+    chunk = _chunk_function(K, L, all_states)
+    acc = chunk.mapaccum("gear_dp_cycle", n_chunks)
+    V0 = ca.MX.sym("V0", 2 * K)
+    ins = [ca.MX.sym(n, L, n_chunks) for n in ("c0", "c1", "s0", "s1")]
+    Bm = ca.MX.sym("blocked", K, L * n_chunks)
+    res = acc.call([V0, *ins, Bm])
+    if all_states:
+        f = ca.Function("gear_dp_all", [V0, *ins, Bm], [res[1]])
+    else:
+        last = res[0][:, -1]
+        v = last[0]
+        for i in range(1, 2 * K):  # (MX mmin does not skip inf entries)
+            v = ca.fmin(v, last[i])
+        f = ca.Function("gear_dp_value", [V0, *ins, Bm], [v])
+    if m > 1:  # m sequences; the initial state and the shift table are shared
+        fm = f.map(m)  # serial: measured faster than CasADi's thread map for this small body
+        insm = [ca.MX.sym(n, L, n_chunks * m) for n in ("c0", "c1", "s0", "s1")]
+        out = fm(ca.repmat(V0, 1, m), *insm, ca.repmat(Bm, 1, m))
+        f = ca.Function("gear_dp_values", [V0, *insm, Bm], [out])
+    buf, ev = f.buffer()
+    return f, buf, ev
+
+
+def _batch_size(m: int) -> int:
+    """``m`` rounded up to a power of two (few distinct compiled shapes)."""
+    return 1 << max(0, int(m - 1).bit_length())
+
+
 @dataclass(frozen=True)
 class DPResult:
     """Optimal gear sequence of one cost sequence.
@@ -233,7 +269,6 @@ class GearDP:
         bp[:, : self.n] = self.blocked
         self._blocked_pad = bp.ravel(order="F")  # column-major, as CasADi stores it
         self._v0 = self.initial_state()
-        self._funcs: dict = {}
 
     def initial_state(self) -> np.ndarray:
         """Values before step 0: ``gear0`` with unlimited time in gear (the cap state)."""
@@ -260,34 +295,8 @@ class GearDP:
 
     # --- compiled runners -------------------------------------------------------------------------
     def _runner(self, m: int, all_states: bool):
-        """Buffered evaluator of the recursion over the whole (padded) cycle for ``m`` sequences,
-        with its buffer (inputs V0, c0, c1, s0, s1, blocked)."""
-        key = (m, all_states)
-        if key in self._funcs:
-            return self._funcs[key]
-        chunk = _chunk_function(self.K, self.L, all_states)
-        acc = chunk.mapaccum("gear_dp_cycle", self.n_chunks)
-        L, nc, K = self.L, self.n_chunks, self.K
-        V0 = ca.MX.sym("V0", 2 * K)
-        ins = [ca.MX.sym(n, L, nc) for n in ("c0", "c1", "s0", "s1")]
-        Bm = ca.MX.sym("blocked", K, L * nc)
-        res = acc.call([V0, *ins, Bm])
-        if all_states:
-            f = ca.Function("gear_dp_all", [V0, *ins, Bm], [res[1]])
-        else:
-            last = res[0][:, -1]
-            v = last[0]
-            for i in range(1, 2 * K):  # (MX mmin does not skip inf entries)
-                v = ca.fmin(v, last[i])
-            f = ca.Function("gear_dp_value", [V0, *ins, Bm], [v])
-        if m > 1:  # m sequences; the initial state and the shift table are shared
-            fm = f.map(m)  # serial: measured faster than CasADi's thread map for this small body
-            insm = [ca.MX.sym(n, L, nc * m) for n in ("c0", "c1", "s0", "s1")]
-            out = fm(ca.repmat(V0, 1, m), *insm, ca.repmat(Bm, 1, m))
-            f = ca.Function("gear_dp_values", [V0, *insm, Bm], [out])
-        buf, ev = f.buffer()
-        self._funcs[key] = (f, buf, ev)
-        return self._funcs[key]
+        """Buffered evaluator of the recursion over the whole (padded) cycle for ``m`` sequences."""
+        return _runner(self.K, self.L, self.n_chunks, m, all_states)
 
     def values(self, costs0, costs1, shift0=None, shift1=None, block: int = 256) -> np.ndarray:
         """Optimal costs of many cost sequences (rows), without the gears. [J]
@@ -306,11 +315,14 @@ class GearDP:
         out = np.empty(p)
         for a in range(0, p, block):
             b = min(p, a + block)
-            m = b - a
+            m = _batch_size(b - a)
             f, buf, ev = self._runner(m, False)
-            # rows back to back in memory = the column-major layout of the mapped inputs
-            xs = [np.ascontiguousarray(np.broadcast_to(r, (m, self.n_pad)) if r.shape[0] == 1 else r[a:b])
-                  for r in rows]
+            # rows back to back in memory = the column-major layout of the mapped inputs (zero rows pad)
+            xs = []
+            for r in rows:
+                x = np.zeros((m, self.n_pad))
+                x[: b - a] = r if r.shape[0] == 1 else r[a:b]
+                xs.append(x)
             res = np.zeros(m)
             buf.set_arg(0, memoryview(self._v0))
             for i, x in enumerate(xs):
@@ -318,7 +330,7 @@ class GearDP:
             buf.set_arg(5, memoryview(self._blocked_pad))
             buf.set_res(0, memoryview(res))
             ev()
-            out[a:b] = res
+            out[a:b] = res[: b - a]
         return out
 
     def all_states(self, costs0, costs1, shift0=None, shift1=None) -> np.ndarray:

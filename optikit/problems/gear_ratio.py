@@ -322,7 +322,7 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
         constraint_activity=activity, solver_stats=stats, timings_s=timings,
         extra={"problem": pr, "params": params, "timeseries": timeseries_frame(res), "per_cycle": per_cycle,
                "scan": sol.scan, "unmeetable_steps": unmeetable,
-               "saving_vs_baseline_pct": 100.0 * (1.0 - j_exact / j_base),
+               "saving_vs_baseline_pct": 100.0 * (1.0 - j_exact / j_base), "_cycles": wcs,
                "decoupling_gap_kwh_per_km": j_exact - sol.objective_kwh_per_km})
 
 

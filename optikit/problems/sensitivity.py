@@ -367,12 +367,14 @@ def elasticities(problem: Problem, cycle, names=None, rel_step: float = 1e-5) ->
                "fd_rel_diff": math.nan, "step_change_pct": math.nan}
         if n == "v_min_regen_mps":
             up = p0.copy()
-            up[i] = v + V_MIN_STEP_MPS
+            # in km/h as the problem file and the thesis give it (a cycle step at exactly v_min has no regen,
+            # so 10/3.6 + 5/3.6 and 15/3.6, one ulp apart, would differ)
+            up[i] = (round(v * 3.6, 9) + V_MIN_STEP_MPS * 3.6) / 3.6
             e_up = run.kwh_per_km(up)
             change = 100.0 * (e_up / e0 - 1.0)
             row["step_change_pct"] = change
             if v > 0:
-                arc = math.log(e_up / e0) / math.log((v + V_MIN_STEP_MPS) / v)
+                arc = math.log(e_up / e0) / math.log(up[i] / v)
                 row["elasticity"] = arc
                 row["method"] = (f"arc elasticity over the exact one-sided step v_min -> v_min + 5 km/h "
                                  f"({change:+.3f} % kWh/km); AD gives {el_ad:g} (step function: derivative 0 "

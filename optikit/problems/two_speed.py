@@ -63,7 +63,8 @@ the present.  :func:`derive_shift_map` fits a :class:`~optikit.controllers.
 ShiftMap` (upshift/downshift speed per demanded-acceleration breakpoint, with
 hysteresis and the minimum time in gear): the initial thresholds per
 breakpoint split the DP's gear decisions of the steps nearest to it with the
-fewest misclassified steps (± ``map_hysteresis_kmh`` / 2); then a coordinate
+fewest misclassified steps (± half of each band of ``map_hysteresis_kmh``, one
+search from each, the best map kept); then a coordinate
 search over every threshold (0.5 km/h grid within ±20 km/h, ``down <= up``)
 and over the map's own minimum time in gear (2, 3, 5, 8, 12 s, not below the
 DP's) minimises the backward objective of the map itself — the same energy
@@ -92,7 +93,7 @@ key                             default                     meaning
 ``smooth_eps``                  1e-3                        smoothing of the NLP's model [-]
 ``max_alternations``            4                           IPOPT / DP alternations
 ``map_accel_breakpoints_mps2``  [-0.8,-0.3,0,0.3,0.6,1.0]   shift-map breakpoints [m/s²]
-``map_hysteresis_kmh``          2.0                         initial up − down threshold [km/h]
+``map_hysteresis_kmh``          [2, 6, 10, 15, 20]          initial up − down bands, one search each [km/h]
 ==============================  ==========================  ==================================
 """
 
@@ -133,7 +134,7 @@ DEFAULTS = {
     "smooth_eps": 1e-3,
     "max_alternations": 4,
     "map_accel_breakpoints_mps2": (-0.8, -0.3, 0.0, 0.3, 0.6, 1.0),
-    "map_hysteresis_kmh": 2.0,
+    "map_hysteresis_kmh": (2.0, 6.0, 10.0, 15.0, 20.0),
 }
 #: Thesis design (table 6.1): 7.21 / 5.5, shifting at 35 km/h both ways.
 THESIS_RATIOS = (7.21, 5.5)
@@ -492,14 +493,23 @@ def map_objective(costs: TwoSpeedCosts, r1: float, r2: float, gears_by_cycle: li
 
 def derive_shift_map(costs: TwoSpeedCosts, r1: float, r2: float, dp_results: list[DPResult], *,
                      breakpoints=DEFAULTS["map_accel_breakpoints_mps2"],
-                     hysteresis_kmh: float = DEFAULTS["map_hysteresis_kmh"], shift_time_s: float = 0.5,
+                     hysteresis_kmh=DEFAULTS["map_hysteresis_kmh"], shift_time_s: float = 0.5,
                      min_hysteresis_kmh: float = 0.0, min_time_candidates_s=(2.0, 3.0, 5.0, 8.0, 12.0),
                      max_sweeps: int = 4, grid_kmh: float = 0.5, window_kmh: float = 20.0) -> tuple[ShiftMap, dict]:
     """A shift map reproducing the DP's gear decisions as closely as energy demands (module docstring).
 
+    Parameters
+    ----------
+    hysteresis_kmh
+        Initial up − down band(s): one coordinate search starts from each, the best map is kept. [km/h]
+    min_hysteresis_kmh
+        Smallest band the search may reach. [km/h]
+    min_time_candidates_s
+        The map's minimum times in gear tried (those below the DP's are dropped). [s]
+
     Returns
     -------
-    (ShiftMap, info) with info holding the initial and final objective, sweeps and evaluations.
+    (ShiftMap, info) with info holding the objective of every start, sweeps and evaluations.
     """
     ev = costs.ev
     bp = np.asarray(breakpoints, dtype=float)
@@ -533,68 +543,74 @@ def derive_shift_map(costs: TwoSpeedCosts, r1: float, r2: float, dp_results: lis
     idx = np.arange(nb)
     ok = ~np.isnan(thr)
     thr = np.interp(idx, idx[ok], thr[ok])
-    h = max(hysteresis_kmh, min_hysteresis_kmh) / 3.6
     h_min = min_hysteresis_kmh / 3.6
-    U = np.maximum(thr + h / 2, h)
-    D = np.clip(thr - h / 2, 0.0, None)
     t_min = costs.min_time_in_gear_s
-    T = float(t_min)
     t_cands = np.array(sorted({t_min, *[t for t in min_time_candidates_s if t >= t_min]}))
+    step = grid_kmh / 3.6
+    win = window_kmh / 3.6
+    count = [0]
 
-    def evaluate(Us, Ds, Ts=None):
-        Ts = np.full(Us.shape[0], T) if Ts is None else Ts
+    def evaluate(Us, Ds, Ts):
+        count[0] += Us.shape[0]
         G = [simulate_maps(c[0], c[1], c[2], Us, Ds, bp, Ts) for c in cyc]
         return map_objective(costs, r1, r2, G)
 
-    f = float(evaluate(U[None], D[None])[0])
-    f0 = f
-    n_eval = 1
-    if not math.isfinite(f):  # fall back on the best constant map
-        cands = np.arange(0.0, v_max * 3.6, 1.0) / 3.6
-        Us = np.repeat(cands[:, None], nb, axis=1) + h / 2
-        Ds = np.repeat(np.clip(cands - h / 2, 0.0, None)[:, None], nb, axis=1)
-        vals = evaluate(Us, Ds)
-        n_eval += cands.size
-        j = int(np.argmin(vals))
-        U, D, f = Us[j].copy(), Ds[j].copy(), float(vals[j])
-    step = grid_kmh / 3.6
-    win = window_kmh / 3.6
-    sweeps = 0
-    for sweeps in range(1, max_sweeps + 1):
-        improved = False
-        for b in range(nb):
-            for which in ("up", "down"):
-                cur = U[b] if which == "up" else D[b]
-                cand = cur + np.arange(-win, win + 1e-9, step)
-                if which == "up":
-                    cand = cand[(cand >= D[b] + h_min - 1e-12) & (cand <= v_max)]
-                else:
-                    cand = cand[(cand >= 0.0) & (cand <= U[b] - h_min + 1e-12)]
-                if cand.size == 0:
-                    continue
-                Us = np.repeat(U[None], cand.size, axis=0)
-                Ds = np.repeat(D[None], cand.size, axis=0)
-                (Us if which == "up" else Ds)[:, b] = cand
-                vals = evaluate(Us, Ds)
-                n_eval += cand.size
+    def descend(U, D, T):
+        f = float(evaluate(U[None], D[None], np.array([T]))[0])
+        if not math.isfinite(f):  # fall back on the best constant map with this band
+            band = float(np.mean(U - D))
+            cands = np.arange(0.0, v_max * 3.6, 1.0) / 3.6
+            Us = np.repeat(cands[:, None], nb, axis=1) + band / 2
+            Ds = np.repeat(np.clip(cands - band / 2, 0.0, None)[:, None], nb, axis=1)
+            vals = evaluate(Us, Ds, np.full(cands.size, T))
+            j = int(np.argmin(vals))
+            U, D, f = Us[j].copy(), Ds[j].copy(), float(vals[j])
+        sweeps = 0
+        for sweeps in range(1, max_sweeps + 1):
+            improved = False
+            for b in range(nb):
+                for which in ("up", "down"):
+                    cur = U[b] if which == "up" else D[b]
+                    cand = cur + np.arange(-win, win + 1e-9, step)
+                    if which == "up":
+                        cand = cand[(cand >= D[b] + h_min - 1e-12) & (cand <= v_max)]
+                    else:
+                        cand = cand[(cand >= 0.0) & (cand <= U[b] - h_min + 1e-12)]
+                    if cand.size == 0:
+                        continue
+                    Us = np.repeat(U[None], cand.size, axis=0)
+                    Ds = np.repeat(D[None], cand.size, axis=0)
+                    (Us if which == "up" else Ds)[:, b] = cand
+                    vals = evaluate(Us, Ds, np.full(cand.size, T))
+                    j = int(np.argmin(vals))
+                    if vals[j] < f - 1e-12 * abs(f):
+                        f = float(vals[j])
+                        U, D = Us[j].copy(), Ds[j].copy()
+                        improved = True
+            if t_cands.size > 1:  # the map's own minimum time in gear (>= the DP's)
+                vals = evaluate(np.repeat(U[None], t_cands.size, 0), np.repeat(D[None], t_cands.size, 0), t_cands)
                 j = int(np.argmin(vals))
                 if vals[j] < f - 1e-12 * abs(f):
-                    f = float(vals[j])
-                    U, D = Us[j].copy(), Ds[j].copy()
+                    f, T = float(vals[j]), float(t_cands[j])
                     improved = True
-        if t_cands.size > 1:  # the map's own minimum time in gear (>= the DP's)
-            vals = evaluate(np.repeat(U[None], t_cands.size, 0), np.repeat(D[None], t_cands.size, 0), t_cands)
-            n_eval += t_cands.size
-            j = int(np.argmin(vals))
-            if vals[j] < f - 1e-12 * abs(f):
-                f, T = float(vals[j]), float(t_cands[j])
-                improved = True
-        if not improved:
-            break
+            if not improved:
+                break
+        return U, D, T, f, sweeps
+
+    starts = np.atleast_1d(np.asarray(hysteresis_kmh, dtype=float))
+    best, tried = None, []
+    for hk in starts:
+        h = max(float(hk), min_hysteresis_kmh) / 3.6
+        U0 = np.maximum(thr + h / 2, h)
+        D0 = np.clip(thr - h / 2, 0.0, None)
+        U, D, T, f, sweeps = descend(U0, D0, float(t_min))
+        tried.append({"initial_band_kmh": float(hk), "kwh_per_km": f, "sweeps": sweeps})
+        if best is None or f < best[3] - 1e-12 * abs(f):
+            best = (U, D, T, f)
+    U, D, T, f = best
     smap = ShiftMap(accel_breakpoints_mps2=tuple(bp), upshift_speed_mps=tuple(U), downshift_speed_mps=tuple(D),
                     min_time_in_gear_s=T, shift_time_s=shift_time_s, name="two-speed-optimum")
-    return smap, {"initial_kwh_per_km": f0, "final_kwh_per_km": f, "sweeps": sweeps, "candidate_maps": n_eval,
-                  "grid_kmh": grid_kmh}
+    return smap, {"final_kwh_per_km": f, "starts": tried, "candidate_maps": count[0], "grid_kmh": grid_kmh}
 
 
 # ----------------------------------------------------------------------------
@@ -612,8 +628,13 @@ def _options(problem: Problem, opts: dict) -> dict:
     o["smooth_eps"] = study_option(problem, opts, "smooth_eps", DEFAULTS["smooth_eps"], lo=0.0, hi=0.1)
     o["max_alternations"] = study_option(problem, opts, "max_alternations", DEFAULTS["max_alternations"], lo=0,
                                          hi=50, kind=int)
-    o["map_hysteresis_kmh"] = study_option(problem, opts, "map_hysteresis_kmh", DEFAULTS["map_hysteresis_kmh"],
-                                           lo=0.0, hi=50.0)
+    hy = opts.get("map_hysteresis_kmh", problem.study.get("map_hysteresis_kmh", DEFAULTS["map_hysteresis_kmh"]))
+    hy = [hy] if isinstance(hy, (int, float)) and not isinstance(hy, bool) else hy
+    if not isinstance(hy, (list, tuple)) or not hy or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and 0.0 <= x <= 50.0 for x in hy):
+        raise ConfigError(f"field 'study.map_hysteresis_kmh': expected a number or a list of numbers in "
+                          f"[0, 50] km/h, got {hy!r}", problem.source or None)
+    o["map_hysteresis_kmh"] = tuple(float(x) for x in hy)
     o["unmeetable_steps"] = study_option(problem, opts, "unmeetable_steps", "exclude", kind=str)
     bp = opts.get("map_accel_breakpoints_mps2", problem.study.get("map_accel_breakpoints_mps2",
                                                                   DEFAULTS["map_accel_breakpoints_mps2"]))

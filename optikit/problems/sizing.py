@@ -1,0 +1,688 @@
+"""Motor sizing: the torque scale ``s`` jointly with the ratio(s) (issue 5, study kind 'sizing').
+
+Scaling law (:meth:`optikit.config.Motor.scaled`): ``T_max``, ``P_max``,
+``P_gen`` and ``I_max`` ∝ s (so ``k_T`` and the corner speed stay), copper
+constant ``k_c`` ∝ 1/s, speed-loss constants ``k_h``, ``k_ed``, ``k_w`` ∝ s,
+motor mass ∝ s (the model adds ``m_motor (s − 1)`` to the vehicle mass: 480 kg
+× (s − 1) for the elfa-200, 350 kg × (s − 1) per elfa-160 of the dual truck).
+The inverter is kept (its losses depend on the current, which for a given
+torque does not change with s).  Bigger motors lose less in copper and more at
+speed, and weigh more: the energy per km has an interior optimum in s when the
+requirements allow it.
+
+Formulation by layout (``powertrain.layout``):
+
+* **single**: design ``(s, g)``.  Objective ``J(s, g) = Σ_c w_c E_c / d_c``
+  from the backward model, every step within the (scaled) envelope and speed
+  limit, the requirements (:func:`~optikit.problems.common.
+  requirement_margins` with the scaled motor), ``s ∈ [scale_min, scale_max]``,
+  ``g ∈ [ratio_min, ratio_max]``.  Solved by IPOPT on the whole cycle set
+  (CasADi ``mapaccum``, SoC carried, exact first and second derivatives of a
+  smoothed copy of the model, ``smooth_eps``) from the best point of the
+  trade-off curve; re-evaluated with the exact model.
+* **two-speed**: design ``(s, g1, g2, gears, shift map)``.  The two-speed
+  study (:mod:`optikit.problems.two_speed`: exact DP over the gears, compass
+  search and IPOPT on the ratios) is the inner problem at each ``s``; the
+  outer problem in ``s`` is a bounded 1-D search (Brent's method,
+  ``scipy.optimize.minimize_scalar``) between the neighbours of the best
+  grid point of the trade-off curve.
+* **dual**: design ``s`` (common to both motors) and, with
+  ``optimise_ratios``, the front and rear ratios.  The inner problem is the
+  exact per-step torque split (:mod:`optikit.problems.torque_split`); the
+  outer problem is IPOPT on ``J*(s[, g_f, g_r])`` with the envelope-theorem
+  gradient (:func:`optikit.problems.torque_split.outer_nlp`), from the best
+  grid point.
+
+*Trade-off curve* (``extra["tradeoff"]``): the optimal energy per km at each
+``s`` of ``scale_grid_points`` values over ``[scale_min, scale_max]`` — the
+ratio optimised at each ``s`` for single (scan over the ratio, then IPOPT in
+the ratio with ``s`` fixed) and two-speed (the two-speed study), the ratios
+held at the problem's for dual (``optimise_ratios`` then moves them only in
+the joint polish).  Points where no design meets the requirements or the
+cycle are marked with the binding one.  The tests compare the joint optimum
+with a grid over ``s``.
+
+*Steps no design can follow* (``unmeetable_steps``): judged at ``s =
+scale_max`` and the largest ratio each motor's speed limit allows, as in the
+gear-ratio and torque-split studies.
+
+Study keys (``[study]``), besides the common ones of
+:mod:`optikit.problems.common` (and, for two-speed, the two-speed study's):
+
+=========================  ========  ===============================================
+key                        default   meaning
+=========================  ========  ===============================================
+``scale_min``              0.5       lower bound of s
+``scale_max``              2.0       upper bound of s
+``scale_grid_points``      13        points of the trade-off curve (>= 2)
+``ratio_scan_step``        0.25      single: ratio scan step at each s
+``smooth_eps``             1e-3      single: smoothing of the NLP's model (relative)
+``optimise_ratios``        false     dual: front and rear ratios with s
+``share_grid_points``      101       dual: first level of the per-step share search
+=========================  ========  ===============================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from optikit.backward.model import BackwardModel, output_index
+from optikit.components import motor as motor_c, vehicle
+from optikit.config import Problem
+from optikit.errors import ConfigError
+from optikit.problems import torque_split as tsplit
+from optikit.problems.common import (COMMON_STUDY_KEYS, OptimisationResult, Requirements, binding_requirement,
+                                     check_study_keys, evaluate_design, requirement_margins, resolve_cycles,
+                                     study_option, timeseries_frame)
+
+__all__ = ["solve", "tradeoff_single", "solve_single_joint", "plot_tradeoff", "write_plots", "STUDY_KEYS",
+           "scaled_problem", "step_reasons_single"]
+
+STUDY = "sizing"
+STUDY_KEYS = ("scale_min", "scale_max", "scale_grid_points", "ratio_scan_step", "smooth_eps", "optimise_ratios",
+              "share_grid_points")
+J_PER_M_PER_KWH_PER_KM = 3600.0
+
+_I_P = output_index("battery_power_w")
+_I_INF = output_index("infeasible")
+_I_MARGIN = output_index("traction_torque_margin_nm")
+_I_OSPD = output_index("overspeed_margin_rad_s")
+
+
+# ----------------------------------------------------------------------------
+# Options
+# ----------------------------------------------------------------------------
+
+def _two_speed_keys() -> tuple:
+    try:
+        from optikit.problems import two_speed
+    except ImportError:  # pragma: no cover - the two-speed study ships with optikit
+        return ()
+    return tuple(two_speed.STUDY_KEYS)
+
+
+def options(problem: Problem, opts: dict) -> dict:
+    """The study's settings, checked (bounds with lower > upper are a :class:`ConfigError`)."""
+    layout = problem.powertrain.layout
+    own = STUDY_KEYS + (_two_speed_keys() if layout == "two-speed" else ())
+    check_study_keys(problem, own)
+    src = problem.source or None
+    unknown = set(opts) - set(own) - {"unmeetable_steps"}
+    if unknown:
+        raise ConfigError(f"unknown option(s) {', '.join(sorted(unknown))}; allowed: {', '.join(own)}", src)
+    o = {
+        "scale_min": study_option(problem, opts, "scale_min", 0.5, lo=0.05, hi=20.0),
+        "scale_max": study_option(problem, opts, "scale_max", 2.0, lo=0.05, hi=20.0),
+        "scale_grid_points": study_option(problem, opts, "scale_grid_points", 13, lo=2, hi=200, kind=int),
+        "ratio_scan_step": study_option(problem, opts, "ratio_scan_step", 0.25, lo=1e-3, hi=10.0, lo_open=True),
+        "smooth_eps": study_option(problem, opts, "smooth_eps", 1e-3, lo=0.0, hi=0.1),
+        "optimise_ratios": study_option(problem, opts, "optimise_ratios", False, kind=bool),
+        "share_grid_points": study_option(problem, opts, "share_grid_points", 101, lo=11, hi=2001, kind=int),
+        "unmeetable_steps": study_option(problem, opts, "unmeetable_steps", "exclude", kind=str),
+    }
+    if o["scale_min"] > o["scale_max"]:
+        raise ConfigError(f"study bounds: scale_min {o['scale_min']:g} > scale_max {o['scale_max']:g}", src)
+    o["inner_opts"] = {k: opts[k] for k in _two_speed_keys() if k in opts}
+    return o
+
+
+def scaled_problem(problem: Problem, s: float, **changes) -> Problem:
+    """The problem with motor torque scale ``s`` (both motors for dual) and other powertrain fields."""
+    return problem.replace(powertrain=dataclasses.replace(problem.powertrain, torque_scale=float(s), **changes))
+
+
+def _motor_mass_kg(problem: Problem, s: float) -> float:
+    pr = problem
+    m = pr.rear_motor.mass_kg * s
+    if pr.powertrain.layout == "dual":
+        m += pr.front_motor.mass_kg * s
+    return float(m)
+
+
+# ----------------------------------------------------------------------------
+# Single layout: (s, g) on the backward model
+# ----------------------------------------------------------------------------
+
+def step_reasons_single(model: BackwardModel, data: np.ndarray, p: np.ndarray, req: Requirements) -> np.ndarray:
+    """Per step: 0, or why no ratio in bounds can follow it at the scale in ``p`` (1 envelope, 2 speed, 3 braking).
+
+    The wheel envelope ``min(T_max g η / r_w, P_max η / v)`` grows with the
+    ratio, so its largest value is at the largest ratio the speed limit allows.
+    """
+    pr = model.problem
+    P = dict(zip(model.param_names, p))
+    r_w, eta = P["wheel_radius_m"], P["gearbox_efficiency"]
+    m = pr.rear_motor.scaled(P["torque_scale"])
+    v = data[0]
+    moving = data[4] > 0
+    f_req = np.asarray(tsplit.demanded_force_n(model, data, p), dtype=float)
+    with np.errstate(divide="ignore"):
+        g_hi = np.minimum(req.ratio_max, m.max_speed_rad_s * r_w / np.maximum(v, 1e-12))
+    runs = g_hi >= req.ratio_min
+    f_max = np.where(runs, np.asarray(motor_c.max_torque_nm(m, v * g_hi / r_w)) * g_hi * eta / r_w, 0.0)
+    reason = np.zeros(v.size, dtype=np.int8)
+    reason[moving & ~runs] = 2
+    reason[(reason == 0) & moving & (f_req > 0) & (f_req > f_max)] = 1
+    f_bmax = float(vehicle.max_brake_force_n(model.truck_with(p), float(model.effective_mass_kg(p))))
+    reason[(reason == 0) & moving & (-f_req > f_bmax)] = 3
+    return reason
+
+
+class _SingleNLP:
+    """IPOPT over (s, g) on the smoothed backward model over the cycle set (exact derivatives).
+
+    ``solve(x0, s_bounds, g_bounds)`` with ``s_bounds`` a point fixes ``s``
+    (the trade-off curve); the solver object is built once.
+    """
+
+    def __init__(self, problem: Problem, wcs, req: Requirements, exempt, smooth_eps: float):
+        model = BackwardModel(problem, smooth_eps=smooth_eps)
+        self.model = model
+        x = ca.MX.sym("x", 2)
+        p = tsplit.param_expr(model, {}, {"torque_scale": x[0], "gear_ratio": x[1]})
+        obj = 0.0
+        cons = []
+        t_scale = problem.rear_motor.max_torque_nm
+        for wc, ex in zip(wcs, exempt):
+            prep = model.prepare(wc.cycle)
+            n = prep.n_steps
+            Y, totals, _ = model.cycle_function(n)(problem.battery.soc_initial, prep.data_dm, prep.ctrl_dm, p)
+            dist = float(prep.data[0] @ prep.data[3])
+            obj = obj + wc.weight * totals[_I_P] / dist / J_PER_M_PER_KWH_PER_KM
+            keep = np.flatnonzero((prep.data[4] > 0) & ~ex)
+            if keep.size:
+                cons.append(Y[_I_MARGIN, keep].T / t_scale)
+                cons.append(Y[_I_OSPD, keep].T / 100.0)
+        marg = requirement_margins(problem, req, [(problem.rear_motor.scaled(x[0]), x[1])])
+        cons += [marg["top_speed_overspeed_rad_s"] / 100.0, marg["top_speed_force_n"] / 1e4,
+                 marg["gradeability_force_n"] / 1e4]
+        self.g = ca.vertcat(*cons)
+        self.solver = ca.nlpsol("sizing_single", "ipopt", {"x": x, "f": obj, "g": self.g},
+                                {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 200,
+                                 "ipopt.tol": 1e-9, "ipopt.sb": "yes"})
+        self.n_solves = 0
+
+    def solve(self, x0, s_bounds, g_bounds) -> dict:
+        self.n_solves += 1
+        sol = self.solver(x0=list(x0), lbx=[s_bounds[0], g_bounds[0]], ubx=[s_bounds[1], g_bounds[1]], lbg=0.0,
+                          ubg=np.inf)
+        st = self.solver.stats()
+        return {"x": np.asarray(sol["x"]).ravel(), "f": float(sol["f"]), "return_status": st.get("return_status"),
+                "success": bool(st.get("success")), "iterations": st.get("iter_count")}
+
+
+def _exact_single(problem: Problem, wcs, s: float, g: float):
+    """Exact weighted kWh/km, the results and the number of infeasible steps at (s, g)."""
+    j, res = evaluate_design(problem, wcs, {"torque_scale": s, "gear_ratio": g})
+    return j, res
+
+
+def _ratio_scan(problem: Problem, wcs, req: Requirements, exempt, s: float, step: float):
+    """Exact objective on a ratio grid at scale ``s`` (one mapped call per cycle); infeasible points +inf."""
+    model = BackwardModel(problem)
+    lim = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
+    lo, hi = lim
+    if hi < lo:
+        return np.array([]), np.array([])
+    grid = np.unique(np.append(np.arange(lo, hi, step), hi))
+    J = np.zeros(grid.size)
+    ok = np.ones(grid.size, bool)
+    for i, g in enumerate(grid):
+        m = requirement_margins(problem, req, [(problem.rear_motor.scaled(s), g)])
+        if binding_requirement({k: float(v) for k, v in m.items()}) is not None:
+            ok[i] = False
+    P = np.array([model.parameter_vector({"torque_scale": s, "gear_ratio": g}) for g in grid]).T
+    for wc, ex in zip(wcs, exempt):
+        prep = model.prepare(wc.cycle)
+        n = prep.n_steps
+        f = model.cycle_function(n).map("ratios", "serial", grid.size, [0, 1, 2], [])
+        Y, totals, _ = f(problem.battery.soc_initial, prep.data_dm, prep.ctrl_dm, ca.DM(P))
+        Y = np.asarray(Y)
+        totals = np.asarray(totals)
+        dist = float(prep.data[0] @ prep.data[3])
+        J += wc.weight * totals[_I_P] / dist / J_PER_M_PER_KWH_PER_KM
+        inf = Y[_I_INF].reshape(grid.size, n) > 0.5
+        ok &= ~np.any(inf[:, ~ex], axis=1)
+    return grid, np.where(ok, J, np.inf)
+
+
+def tradeoff_single(problem: Problem, wcs, req: Requirements, scales, o: dict, nlp: _SingleNLP, exempt) -> list[dict]:
+    """Optimal ratio and energy at each scale (ratio scan, then IPOPT in the ratio with s fixed)."""
+    rows = []
+    for s in scales:
+        grid, J = _ratio_scan(problem, wcs, req, exempt, s, o["ratio_scan_step"])
+        if grid.size == 0 or not np.isfinite(J).any():
+            rows.append(_infeasible_row(problem, req, s, grid))
+            continue
+        i = int(np.argmin(J))
+        lim = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
+        g_lo = grid[max(i - 1, 0)]
+        g_hi = grid[min(i + 1, grid.size - 1)]
+        r = nlp.solve((s, grid[i]), (s, s), (max(g_lo, lim[0]), min(g_hi, lim[1])))
+        g = float(r["x"][1]) if r["success"] else float(grid[i])
+        j, res = _exact_single(problem, wcs, s, g)
+        if not r["success"] or not _feasible(res, wcs, exempt) or j > J[i]:
+            g, j = float(grid[i]), float(J[i])  # the exact scan point is better (or the NLP failed there)
+        rows.append({"torque_scale": float(s), "gear_ratio": g, "kwh_per_km": j, "status": "optimal",
+                     "binding": None, "motor_mass_kg": _motor_mass_kg(problem, s), "nlp": r["return_status"]})
+    return rows
+
+
+def _feasible(res, wcs, exempt) -> bool:
+    for r, ex in zip(res, exempt):
+        inf = r.timeseries["infeasible"].to_numpy()
+        if np.any(inf & ~ex):
+            return False
+    return True
+
+
+def _infeasible_row(problem: Problem, req: Requirements, s: float, grid) -> dict:
+    """A curve point without a feasible ratio, with what binds."""
+    m_s = problem.rear_motor.scaled(s)
+    lim = tsplit.ratio_limits(problem, req, [m_s])[0]
+    g_best = lim[1] if lim[1] >= lim[0] else lim[0]
+    marg = {k: float(v) for k, v in requirement_margins(problem, req, [(m_s, g_best)]).items()}
+    bind = binding_requirement(marg) or "cycle traction envelope"
+    return {"torque_scale": float(s), "gear_ratio": None, "kwh_per_km": None, "status": "infeasible",
+            "binding": bind, "motor_mass_kg": _motor_mass_kg(problem, s)}
+
+
+def solve_single_joint(problem: Problem, wcs, req: Requirements, o: dict, curve: list[dict], nlp: _SingleNLP,
+                       exempt):
+    """IPOPT over (s, g) from the best curve point; the exact evaluation decides against the curve's best."""
+    feas = [r for r in curve if r["status"] == "optimal"]
+    best = min(feas, key=lambda r: r["kwh_per_km"])
+    r = nlp.solve((best["torque_scale"], best["gear_ratio"]), (o["scale_min"], o["scale_max"]),
+                  (req.ratio_min, req.ratio_max))
+    s, g = (float(v) for v in r["x"])
+    out = {"nlp": r, "from_curve": {"torque_scale": best["torque_scale"], "gear_ratio": best["gear_ratio"],
+                                    "kwh_per_km": best["kwh_per_km"]}}
+    if r["success"]:
+        j, res = _exact_single(problem, wcs, s, g)
+        m = {k: float(v) for k, v in requirement_margins(problem, req, [(problem.rear_motor.scaled(s), g)]).items()}
+        if _feasible(res, wcs, exempt) and binding_requirement(m) is None and j <= best["kwh_per_km"]:
+            return s, g, j, res, out
+    out["kept_curve_point"] = True
+    s, g = best["torque_scale"], best["gear_ratio"]
+    j, res = _exact_single(problem, wcs, s, g)
+    return s, g, j, res, out
+
+
+# ----------------------------------------------------------------------------
+# Dual and two-speed: an inner study at each s
+# ----------------------------------------------------------------------------
+
+def _dual_inner(problem, wcs, req, o):
+    def inner(s, optimise_ratios=False):
+        return tsplit.optimise_split(problem, wcs, req, optimise_ratios=optimise_ratios, scale=float(s),
+                                     grid_points=o["share_grid_points"], keep_candidates=False,
+                                     unmeetable=o["unmeetable_steps"], reason_scale=o["scale_max"])
+    return inner
+
+
+def _dual_row(s, sol, problem) -> dict:
+    return {"torque_scale": float(s), "front_gear_ratio": sol.params.get("front_gear_ratio"),
+            "gear_ratio": sol.params.get("gear_ratio"),
+            "kwh_per_km": sol.kwh_per_km if sol.status == "optimal" else None, "status": sol.status,
+            "binding": sol.binding, "motor_mass_kg": _motor_mass_kg(problem, s)}
+
+
+def _dual_joint(problem, wcs, req, o, curve, inner):
+    """IPOPT on J*(s[, g_f, g_r]) with the envelope gradient, from the best curve point."""
+    feas = [r for r in curve if r["status"] == "optimal"]
+    best = min(feas, key=lambda r: r["kwh_per_km"])
+    ev = tsplit.evaluator_for(problem, True)
+    model = ev.model
+    preps = [model.prepare(wc.cycle) for wc in wcs]
+    weights = np.array([wc.weight for wc in wcs])
+    pt = problem.powertrain
+    p_r = model.parameter_vector({"torque_scale": o["scale_max"], "front_torque_scale": o["scale_max"]})
+    exempt = [np.isin(tsplit.step_reasons(model, pr.data, p_r, req), (1, 2)) for pr in preps]
+    opt_r = o["optimise_ratios"]
+    var_params = [("torque_scale", "front_torque_scale")]
+    x0 = [best["torque_scale"]]
+    lbx, ubx = [o["scale_min"]], [o["scale_max"]]
+    if opt_r:
+        var_params += [("front_gear_ratio",), ("gear_ratio",)]
+        x0 += [pt.front_gear_ratio, pt.gear_ratio]
+        lbx += [req.ratio_min, req.ratio_min]
+        ubx += [req.ratio_max, req.ratio_max]
+
+    def unpack(x):
+        s = float(x[0])
+        gf, gr = (float(x[1]), float(x[2])) if opt_r else (pt.front_gear_ratio, pt.gear_ratio)
+        return s, gf, gr
+
+    def run_inner(x):
+        s, gf, gr = unpack(x)
+        p = model.parameter_vector({"torque_scale": s, "front_torque_scale": s, "front_gear_ratio": gf,
+                                    "gear_ratio": gr})
+        sps = [tsplit.optimal_split(ev, prep, p, grid_points=o["share_grid_points"], exempt=ex, keep_candidates=False)
+               for prep, ex in zip(preps, exempt)]
+        return sps, float(np.sum(weights * [s_.kwh_per_km for s_ in sps]))
+
+    def constraints(x):
+        s = x[0]
+        gf, gr = (x[1], x[2]) if opt_r else (pt.front_gear_ratio, pt.gear_ratio)
+        p = tsplit.param_expr(model, {}, {"torque_scale": s, "front_torque_scale": s, "front_gear_ratio": gf,
+                                          "gear_ratio": gr})
+        marg = requirement_margins(problem, req, [(problem.front_motor.scaled(s), gf), (problem.rear_motor.scaled(s), gr)])
+        return ca.vertcat(marg["top_speed_overspeed_rad_s"] / 100.0, marg["top_speed_force_n"] / 1e4,
+                          marg["gradeability_force_n"] / 1e4, tsplit.cycle_constraints(model, preps, exempt, p))
+
+    try:
+        x, st, hist = tsplit.outer_nlp(model, preps, weights, var_params, x0, lbx, ubx, run_inner, constraints)
+    except RuntimeError as exc:
+        x, st, hist = np.asarray(x0), {"return_status": f"error: {str(exc).splitlines()[0]}", "success": False}, []
+    s, gf, gr = unpack(x)
+    return s, gf, gr, st, hist, best
+
+
+def _two_speed_inner(problem, wcs, o):
+    from optikit.problems import two_speed
+
+    keys = set(COMMON_STUDY_KEYS) | set(two_speed.STUDY_KEYS)
+    study = {k: v for k, v in problem.study.items() if k in keys and k != "validation_cycles"}
+    study["kind"] = "two-speed"
+
+    def inner(s):
+        pr = scaled_problem(problem, s).replace(study=study)
+        return two_speed.solve(pr, wcs, **o["inner_opts"])
+    return inner
+
+
+# ----------------------------------------------------------------------------
+# The study
+# ----------------------------------------------------------------------------
+
+def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
+    """Optimise the motor torque scale jointly with the ratio(s).
+
+    Parameters
+    ----------
+    problem
+        A problem with layout 'single', 'two-speed' or 'dual'.
+    cycles
+        Cycle names or objects (default the problem's, with its weights).
+    **opts
+        Overrides of the study keys (module docstring).
+
+    Returns
+    -------
+    OptimisationResult
+        ``design`` holds ``torque_scale`` and the ratio(s); ``extra`` holds
+        ``tradeoff`` (the energy-versus-size curve), ``problem``, ``params``,
+        ``timeseries``, ``per_cycle``, ``shift_map`` / ``split_map`` for the
+        forward replay and ``unmeetable_steps``.
+    """
+    t0 = time.perf_counter()
+    o = options(problem, opts)
+    src = problem.source or None
+    req = Requirements.from_study(problem.study, src)
+    layout = problem.powertrain.layout
+    wcs = resolve_cycles(problem, cycles)
+    scales = np.linspace(o["scale_min"], o["scale_max"], o["scale_grid_points"])
+    if layout == "single":
+        return _solve_single(problem, wcs, req, o, scales, t0)
+    if layout == "dual":
+        return _solve_dual(problem, wcs, req, o, scales, t0)
+    return _solve_two_speed(problem, wcs, req, o, scales, t0)
+
+
+def _baseline(problem: Problem, wcs) -> dict:
+    pt = problem.powertrain
+    params = {"torque_scale": 1.0, "gear_ratio": pt.gear_ratio}
+    if pt.layout == "dual":
+        params.update(front_torque_scale=1.0, front_gear_ratio=pt.front_gear_ratio)
+    j, res = evaluate_design(problem, wcs, params)
+    return {"design": params, "kwh_per_km": j, "control": "the model's defaults (equal split / first gear)"
+            if pt.layout != "single" else "single ratio",
+            "per_cycle": [{"cycle": r.cycle_name, "kwh_per_km": r.kwh_per_km,
+                           "infeasible_steps": r.summary["infeasible_steps"]} for r in res]}
+
+
+def _no_feasible_point(curve, o, req, problem, t0, stats, extra) -> OptimisationResult:
+    binds = [r["binding"] for r in curve if r.get("binding")]
+    bind = max(set(binds), key=binds.count) if binds else "cycle traction envelope"
+    return OptimisationResult(STUDY, "infeasible", binding=bind,
+                              message=f"no motor scale in [{o['scale_min']:g}, {o['scale_max']:g}] with a ratio in "
+                                      f"[{req.ratio_min:g}, {req.ratio_max:g}] meets '{bind}' (checked at "
+                                      f"{len(curve)} scales; at s = {o['scale_max']:g}: "
+                                      f"{curve[-1].get('binding')})",
+                              solver_stats=stats, timings_s={"total": time.perf_counter() - t0},
+                              extra={"tradeoff": curve, **extra})
+
+
+def _solve_single(problem, wcs, req, o, scales, t0) -> OptimisationResult:
+    model = BackwardModel(problem)
+    p_r = model.parameter_vector({"torque_scale": o["scale_max"]})
+    reasons = [step_reasons_single(model, model.cycle_data(wc.cycle), p_r, req) for wc in wcs]
+    unmeet = tsplit.unmeetable_rows(wcs, reasons)
+    exempt = [np.isin(r, (1, 2)) for r in reasons]
+    if unmeet and o["unmeetable_steps"] == "fail":
+        r0 = unmeet[0]
+        return OptimisationResult(STUDY, "infeasible", binding="unmeetable cycle steps",
+                                  message=f"{len(unmeet)} step(s) no design in the bounds can follow (first: cycle "
+                                          f"'{r0['cycle']}' t = {r0['time_s']:g} s: {r0['reason']})",
+                                  extra={"unmeetable_steps": unmeet})
+    t1 = time.perf_counter()
+    nlp = _SingleNLP(problem, wcs, req, exempt, o["smooth_eps"])
+    t_build = time.perf_counter() - t1
+    curve = tradeoff_single(problem, wcs, req, scales, o, nlp, exempt)
+    t_curve = time.perf_counter() - t1 - t_build
+    stats = {"curve_points": len(curve), "nlp_solves": nlp.n_solves}
+    if not any(r["status"] == "optimal" for r in curve):
+        return _no_feasible_point(curve, o, req, problem, t0, stats, {"unmeetable_steps": unmeet})
+    s, g, j, res, joint = solve_single_joint(problem, wcs, req, o, curve, nlp, exempt)
+    stats.update({"joint_nlp": {k: v for k, v in joint["nlp"].items() if k != "x"},
+                  "from_curve": joint["from_curve"], "kept_curve_point": joint.get("kept_curve_point", False),
+                  "nlp_solves": nlp.n_solves})
+    params = {"torque_scale": s, "gear_ratio": g}
+    design_problem = scaled_problem(problem, s, gear_ratio=g)
+    marg = {k: float(v) for k, v in requirement_margins(problem, req, [(problem.rear_motor.scaled(s), g)]).items()}
+    activity = _activity(marg, [r.timeseries["infeasible"].to_numpy() for r in res], exempt, o, s, req, [g], unmeet)
+    baseline = _baseline(problem, wcs)
+    per_cycle = [{"cycle": r.cycle_name, "weight": wc.weight, "kwh_per_km": r.kwh_per_km,
+                  "baseline_kwh_per_km": b["kwh_per_km"], "infeasible_steps": r.summary["infeasible_steps"]}
+                 for r, wc, b in zip(res, wcs, baseline["per_cycle"])]
+    return OptimisationResult(
+        STUDY, "optimal", design={"torque_scale": s, "gear_ratio": g, "motor_mass_kg": _motor_mass_kg(problem, s),
+                                  "layout": "single"},
+        objective_kwh_per_km=j, baseline=baseline, constraint_activity=activity, solver_stats=stats,
+        timings_s={"nlp_build": t_build, "tradeoff": t_curve, "total": time.perf_counter() - t0},
+        extra={"tradeoff": curve, "problem": design_problem, "params": params, "timeseries": timeseries_frame(res),
+               "per_cycle": per_cycle, "unmeetable_steps": unmeet,
+               "saving_vs_baseline_pct": 100.0 * (1.0 - j / baseline["kwh_per_km"]), "_cycles": wcs})
+
+
+def _solve_dual(problem, wcs, req, o, scales, t0) -> OptimisationResult:
+    tsplit.check_dual(problem, STUDY)
+    inner = _dual_inner(problem, wcs, req, o)
+    t1 = time.perf_counter()
+    curve, first = [], None
+    for s in scales:
+        sol = inner(s)
+        if sol.status == "infeasible" and sol.binding == "unmeetable cycle steps":
+            return OptimisationResult(STUDY, "infeasible", binding=sol.binding, message=sol.message,
+                                      extra={"unmeetable_steps": sol.unmeetable})
+        curve.append(_dual_row(s, sol, problem))
+        first = first or sol
+    t_curve = time.perf_counter() - t1
+    stats = {"curve_points": len(curve)}
+    if not any(r["status"] == "optimal" for r in curve):
+        return _no_feasible_point(curve, o, req, problem, t0, stats, {"unmeetable_steps": first.unmeetable})
+    s, gf, gr, st, hist, best = _dual_joint(problem, wcs, req, o, curve, inner)
+    stats.update({"joint_nlp": st, "joint_history": hist,
+                  "from_curve": {k: best[k] for k in ("torque_scale", "kwh_per_km")}})
+    if not st.get("success", False):
+        status = "iteration-limit" if st.get("return_status") == "Maximum_Iterations_Exceeded" else "failed"
+        return OptimisationResult(STUDY, status, message=f"IPOPT on the scale stopped: {st.get('return_status')}",
+                                  solver_stats=stats, last_iterate={"torque_scale": s, "front_gear_ratio": gf,
+                                                                    "gear_ratio": gr},
+                                  extra={"tradeoff": curve}, timings_s={"total": time.perf_counter() - t0})
+    pr_d = tsplit.with_powertrain(problem, front_gear_ratio=gf, gear_ratio=gr)
+    sol = tsplit.optimise_split(pr_d, wcs, req, scale=s, grid_points=o["share_grid_points"],
+                                unmeetable=o["unmeetable_steps"], reason_scale=o["scale_max"])
+    if sol.status != "optimal" or sol.kwh_per_km > best["kwh_per_km"]:
+        stats["kept_curve_point"] = True
+        s = best["torque_scale"]
+        pr_d = problem
+        sol = inner(s)
+    if sol.status != "optimal":
+        return OptimisationResult(STUDY, sol.status, binding=sol.binding, message=sol.message, solver_stats=stats,
+                                  extra={"tradeoff": curve}, timings_s={"total": time.perf_counter() - t0})
+    weights = [wc.weight for wc in wcs]
+    model = BackwardModel(sol.problem)
+    p = model.parameter_vector(sol.params)
+    smap = tsplit.derive_split_map(sol.splits, weights, envelopes=[tsplit.envelope_forces_n(model, prep.data, p)
+                                                                   for prep in sol.preps]) \
+        if all(sp.candidates for sp in sol.splits) else None
+    j = sol.kwh_per_km
+    activity = _activity(sol.margins, [sp.Y[_I_INF] > 0.5 for sp in sol.splits], [sp.exempt for sp in sol.splits],
+                         o, s, req, [sol.params["front_gear_ratio"], sol.params["gear_ratio"]], sol.unmeetable)
+    baseline = _baseline(problem, wcs)
+    per_cycle = [{"cycle": sp.cycle.name, "weight": wc.weight, "kwh_per_km": sp.kwh_per_km,
+                  "baseline_kwh_per_km": b["kwh_per_km"]} for sp, wc, b in zip(sol.splits, wcs, baseline["per_cycle"])]
+    return OptimisationResult(
+        STUDY, "optimal", design={"torque_scale": s, "front_gear_ratio": sol.params["front_gear_ratio"],
+                                  "rear_gear_ratio": sol.params["gear_ratio"], "motor_mass_kg": _motor_mass_kg(problem, s),
+                                  "layout": "dual", "decouple_idle_motor": problem.powertrain.decouple_idle_motor},
+        objective_kwh_per_km=j, baseline=baseline, constraint_activity=activity, solver_stats=stats,
+        timings_s={"tradeoff": t_curve, "total": time.perf_counter() - t0},
+        extra={"tradeoff": curve, "problem": sol.problem, "params": sol.params, "split_map": smap,
+               "timeseries": tsplit.timeseries_of(sol.problem, sol.splits), "per_cycle": per_cycle,
+               "unmeetable_steps": sol.unmeetable, "saving_vs_baseline_pct": 100.0 * (1.0 - j / baseline["kwh_per_km"]),
+               "_cycles": wcs})
+
+
+def _solve_two_speed(problem, wcs, req, o, scales, t0) -> OptimisationResult:
+    from scipy.optimize import minimize_scalar
+
+    inner = _two_speed_inner(problem, wcs, o)
+    cache: dict = {}
+
+    def run(s):
+        key = round(float(s), 10)
+        if key not in cache:
+            cache[key] = inner(key)
+        return cache[key]
+
+    t1 = time.perf_counter()
+    curve = []
+    for s in scales:
+        r = run(s)
+        curve.append({"torque_scale": float(s), "gear_ratio": r.design.get("gear_ratio"),
+                      "gear_ratio_2": r.design.get("gear_ratio_2"), "kwh_per_km": r.objective_kwh_per_km,
+                      "status": r.status, "binding": r.binding, "motor_mass_kg": _motor_mass_kg(problem, s)})
+        if r.binding == "unmeetable cycle steps":
+            return OptimisationResult(STUDY, "infeasible", binding=r.binding, message=r.message,
+                                      extra={"tradeoff": curve})
+    t_curve = time.perf_counter() - t1
+    stats = {"curve_points": len(curve), "inner": "optikit.problems.two_speed.solve"}
+    feas = [i for i, r in enumerate(curve) if r["status"] == "optimal"]
+    if not feas:
+        return _no_feasible_point(curve, o, req, problem, t0, stats, {})
+    i = min(feas, key=lambda k: curve[k]["kwh_per_km"])
+    lo = scales[max(i - 1, 0)]
+    hi = scales[min(i + 1, len(scales) - 1)]
+
+    def f(s):
+        r = run(s)
+        return r.objective_kwh_per_km if r.success else math.inf
+
+    if hi > lo:
+        b = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+        stats["brent"] = {"iterations": int(b.nit), "evaluations": int(b.nfev), "success": bool(b.success)}
+        s = float(b.x) if f(b.x) <= curve[i]["kwh_per_km"] else float(scales[i])
+    else:
+        s = float(scales[i])
+    r = run(s)
+    stats["inner_solves"] = len(cache)
+    ex = dict(r.extra)
+    design = {"torque_scale": s, **r.design, "motor_mass_kg": _motor_mass_kg(problem, s), "layout": "two-speed"}
+    params = {**ex.get("params", {}), "torque_scale": s}
+    baseline = _baseline(problem, wcs)
+    return OptimisationResult(
+        STUDY, "optimal", design=design, objective_kwh_per_km=r.objective_kwh_per_km, baseline=baseline,
+        constraint_activity={"inner": r.constraint_activity, "scale_bounds_active": {
+            "min": abs(s - o["scale_min"]) < 1e-3, "max": abs(s - o["scale_max"]) < 1e-3}},
+        solver_stats={**stats, "inner_stats": r.solver_stats},
+        timings_s={"tradeoff": t_curve, "total": time.perf_counter() - t0},
+        extra={"tradeoff": curve, "problem": ex.get("problem"), "params": params, "shift_map": ex.get("shift_map"),
+               "timeseries": ex.get("timeseries"), "per_cycle": ex.get("per_cycle"),
+               "unmeetable_steps": ex.get("unmeetable_steps", []), "_cycles": wcs,
+               "saving_vs_baseline_pct": 100.0 * (1.0 - r.objective_kwh_per_km / baseline["kwh_per_km"])})
+
+
+def _activity(marg, infeasible, exempt, o, s, req, ratios, unmeet) -> dict:
+    """Which constraints bind at the optimum (``infeasible``: per cycle, the exact model's flags)."""
+    steps_bad = sum(int(np.count_nonzero(np.asarray(f, bool) & ~ex)) for f, ex in zip(infeasible, exempt))
+    return {"requirements": marg,
+            "requirements_active": {k: bool(abs(v) < 1e-3 * (100.0 if k.endswith("rad_s") else 1e4))
+                                    for k, v in marg.items()},
+            "scale_bounds_active": {"min": abs(s - o["scale_min"]) < 1e-4, "max": abs(s - o["scale_max"]) < 1e-4},
+            "ratio_bounds_active": [{"min": abs(g - req.ratio_min) < 1e-4, "max": abs(g - req.ratio_max) < 1e-4}
+                                    for g in ratios],
+            "cycle": {"infeasible_steps": steps_bad, "unmeetable_steps_excluded": len(unmeet)}}
+
+
+# ----------------------------------------------------------------------------
+# Plots (matplotlib, Agg; plots never solve)
+# ----------------------------------------------------------------------------
+
+def plot_tradeoff(result: OptimisationResult, path) -> Path:
+    """Energy per km against the motor torque scale (the trade-off curve), with the optimum (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    curve = result.extra["tradeoff"]
+    s = np.array([r["torque_scale"] for r in curve])
+    j = np.array([np.nan if r["kwh_per_km"] is None else r["kwh_per_km"] for r in curve], dtype=float)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(s, j, "o-", label="optimal energy at each scale")
+    bad = ~np.isfinite(j)
+    if bad.any():
+        y0 = np.nanmin(j) if np.isfinite(j).any() else 0.0
+        ax.plot(s[bad], np.full(bad.sum(), y0), "rx", label="no feasible design")
+    if result.success:
+        ax.plot([result.design["torque_scale"]], [result.objective_kwh_per_km], "k*", ms=12,
+                label=f"optimum s = {result.design['torque_scale']:.3f}")
+        b = result.baseline.get("kwh_per_km")
+        if b is not None:
+            ax.axhline(b, color="grey", ls="--", lw=0.8, label=f"s = 1, problem's design ({b:.4f})")
+    ax2 = ax.twiny()
+    ax2.set_xlim(ax.get_xlim())
+    ticks = ax.get_xticks()
+    ax2.set_xticks(ticks)
+    m0 = curve[0]["motor_mass_kg"] / curve[0]["torque_scale"] if curve else 0.0
+    ax2.set_xticklabels([f"{m0 * t:.0f}" for t in ticks])
+    ax2.set_xlabel("motor mass [kg]")
+    ax.set_xlabel("motor torque scale s [-]")
+    ax.set_ylabel("battery energy [kWh/km]")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_plots(result: OptimisationResult, folder) -> list[Path]:
+    """The trade-off curve and the operating points on the scaled motor's map."""
+    out = []
+    if result.extra.get("tradeoff"):
+        out.append(plot_tradeoff(result, Path(folder) / "tradeoff.png"))
+    if result.success:
+        out += tsplit.plot_motors(result, folder)
+        if result.extra.get("split_map") is not None:
+            out.append(tsplit.plot_split_map(result.extra["split_map"], Path(folder) / "split_map.png"))
+    return out
