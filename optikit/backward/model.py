@@ -455,12 +455,14 @@ class BackwardModel:
 
     @functools.lru_cache(maxsize=16)
     def totals_function(self, n_steps: int, jit: bool = False) -> ca.Function:
-        """``totals(soc0, data, ctrl, p) -> (totals[ny], soc_end)``: the summary only."""
+        """``totals(soc0, data, ctrl, p) -> (totals[ny], soc_end, n_infeasible)``: the summary only."""
         f = self.cycle_function(n_steps, False)
         soc0, data, ctrl, p = f.mx_in()
-        _, totals, soc_end = f(soc0, data, ctrl, p)
-        return ca.Function("totals", [soc0, data, ctrl, p], [totals, soc_end], ["soc0", "data", "ctrl", "p"],
-                           ["totals", "soc_end"], _jit_options() if jit else {})
+        Y, totals, soc_end = f(soc0, data, ctrl, p)
+        n_inf = ca.sum2(Y[_IDX["infeasible"], :] > 0.5)
+        return ca.Function("totals", [soc0, data, ctrl, p], [totals, soc_end, n_inf],
+                           ["soc0", "data", "ctrl", "p"], ["totals", "soc_end", "n_infeasible"],
+                           _jit_options() if jit else {})
 
     def prepare(self, cycle, ctrl: np.ndarray | None = None) -> "PreparedCycle":
         """Cycle data and controls converted once to CasADi matrices, for repeated evaluation."""
@@ -479,8 +481,18 @@ class BackwardModel:
         moving = ((st["speed_mps"] > 1e-9) | (np.abs(st["accel_mps2"]) > 1e-12)).astype(float)
         return np.vstack([st["speed_mps"], st["accel_mps2"], st["grade"], st["dt_s"], moving])
 
-    def evaluate(self, cycle, params: dict[str, float] | None = None, ctrl: np.ndarray | None = None):
+    def evaluate(self, cycle, params: dict[str, float] | None = None, ctrl: np.ndarray | None = None,
+                 timeseries: bool = True, prepared: "PreparedCycle | None" = None):
         """Run the model over ``cycle`` numerically.
+
+        Parameters
+        ----------
+        timeseries
+            Also return the per-step table (False: the summary only, about
+            twice as fast, for sweeps).
+        prepared
+            The cycle already converted by :meth:`prepare` (its controls are used
+            unless ``ctrl`` is given).
 
         Returns
         -------
@@ -488,14 +500,17 @@ class BackwardModel:
         """
         from optikit.backward.result import BackwardResult
 
-        data = self.cycle_data(cycle)
-        n = data.shape[1]
-        if ctrl is None:
-            ctrl = self.default_controls(n)
+        if prepared is None or ctrl is not None:
+            prepared = self.prepare(cycle, ctrl)
+        n = prepared.n_steps
         p = self.parameter_vector(params or {})
-        Y, totals, soc_end = self.cycle_function(n)(self.problem.battery.soc_initial, data, ctrl, p)
-        return BackwardResult.from_arrays(self, cycle, np.asarray(Y), np.asarray(totals).ravel(),
-                                          float(soc_end), p, ctrl)
+        soc0 = self.problem.battery.soc_initial
+        if timeseries:
+            Y, totals, soc_end = self.cycle_function(n)(soc0, prepared.data_dm, prepared.ctrl_dm, p)
+            return BackwardResult.from_arrays(self, cycle, Y.full(), totals.full().ravel(), float(soc_end), p,
+                                              prepared.ctrl)
+        totals, soc_end, n_inf = self.totals_function(n)(soc0, prepared.data_dm, prepared.ctrl_dm, p)
+        return BackwardResult.from_totals(self, cycle, totals.full().ravel(), float(soc_end), int(n_inf), p)
 
 
 @dataclass(frozen=True, eq=False)

@@ -43,16 +43,15 @@ class BackwardResult:
     def to_pandas(self) -> pd.DataFrame:
         return self.timeseries
 
-    @classmethod
-    def from_arrays(cls, model, cycle, Y, totals, soc_end, p, ctrl):
-        from optikit.backward.model import LOSS_PARTS, OUTPUTS, output_index
+    @staticmethod
+    def _summary(model, cycle, totals, soc_end, n_infeasible) -> dict:
+        from optikit.backward.model import LOSS_PARTS, OUTPUTS
 
         tot = {n: float(totals[i]) for i, n in enumerate(OUTPUTS)}
         st = cycle.steps()
         distance_m = float(np.sum(st["speed_mps"] * st["dt_s"]))
         e_batt = tot["battery_power_w"] / J_PER_KWH
         losses = {k: tot[f"loss_{k}_w"] / J_PER_KWH for k in LOSS_PARTS}
-        infeasible = Y[output_index("infeasible")] > 0.5
         dist_km = distance_m / 1000.0
         kwh_km = e_batt / dist_km if dist_km > 0 else float("nan")
         usable = model.problem.battery.usable_energy_kwh
@@ -65,11 +64,27 @@ class BackwardResult:
             "regen_kwh": tot["regen_battery_power_w"] / J_PER_KWH,
             "regen_wheel_kwh": tot["regen_wheel_power_w"] / J_PER_KWH,
             "traction_wheel_kwh": tot["traction_wheel_power_w"] / J_PER_KWH,
-            "infeasible_steps": int(np.count_nonzero(infeasible)),
+            "infeasible_steps": int(n_infeasible),
             "unmet_wheel_kwh": tot["unmet_wheel_power_w"] / J_PER_KWH,
             "soc_end": soc_end,
             "losses_kwh": losses,
         }
+        return summary
+
+    @classmethod
+    def from_totals(cls, model, cycle, totals, soc_end, n_infeasible, p):
+        """A result with the summary only (empty time series)."""
+        summary = cls._summary(model, cycle, totals, soc_end, n_infeasible)
+        params = dict(zip(model.param_names, map(float, p)))
+        return cls(cycle_name=cycle.name, summary=summary, timeseries=pd.DataFrame(), params=params)
+
+    @classmethod
+    def from_arrays(cls, model, cycle, Y, totals, soc_end, p, ctrl):
+        from optikit.backward.model import OUTPUTS, output_index
+
+        infeasible = Y[output_index("infeasible")] > 0.5
+        summary = cls._summary(model, cycle, totals, soc_end, np.count_nonzero(infeasible))
+        st = cycle.steps()
         t_end = cycle.time_s[1:]
         df = pd.DataFrame(Y.T, columns=list(OUTPUTS))
         df.insert(0, "time_s", t_end)

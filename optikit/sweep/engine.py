@@ -387,7 +387,7 @@ def structure_key(problem: Problem) -> str:
                       motors, sorted(problem.inverters.items()))))
 
 
-def simulate_cached(problem: Problem, cycle):
+def simulate_cached(problem: Problem, cycle, timeseries: bool = False):
     """``simulate(problem, cycle)`` reusing a cached model of the same structure.
 
     Parameters
@@ -396,11 +396,13 @@ def simulate_cached(problem: Problem, cycle):
         The point's problem.
     cycle
         A loaded :class:`~optikit.data.cycle.Cycle`.
+    timeseries
+        Also build the per-step table (a sweep keeps only the summary).
 
     Returns
     -------
     BackwardResult
-        Equal to :func:`optikit.backward.api.simulate` ``(problem, cycle)``.
+        Its summary equals that of :func:`optikit.backward.api.simulate` ``(problem, cycle)``.
     """
     from optikit.backward.api import controls_for
     from optikit.backward.model import BackwardModel
@@ -412,7 +414,7 @@ def simulate_cached(problem: Problem, cycle):
         _MODEL_CACHE.put(key, model)
     params = BackwardModel(problem).default_parameters()
     ctrl = controls_for(model, cycle)
-    return model.evaluate(cycle, params=params, ctrl=ctrl)
+    return model.evaluate(cycle, params=params, ctrl=ctrl, timeseries=timeseries)
 
 
 def _action_simulate(problem: Problem, cycle):
