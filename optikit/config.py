@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from optikit.errors import ConfigError, did_you_mean
+from optikit.io import read_text
 
 __all__ = [
     "Truck",
@@ -469,14 +470,7 @@ _KIND_DIR = {"truck": Truck, "motor": Motor, "inverter": Inverter, "battery": Ba
 
 
 def _read_toml(path: Path, label: str) -> dict:
-    if not path.exists():
-        raise ConfigError("file does not exist", label)
-    if path.is_dir():
-        raise ConfigError("is a directory, expected a TOML file", label)
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"not UTF-8 text (byte {exc.start})", label) from None
+    text, _ = read_text(path, ConfigError, "a TOML file")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from optikit.errors import CycleError, did_you_mean
+from optikit.io import read_text
 
 __all__ = ["Cycle", "read_time_csv", "read_csv_table", "SPEED_MAX_MPS", "GRADE_MAX"]
 
@@ -142,16 +143,7 @@ def read_csv_table(path: str | Path, allowed: tuple[str, ...]) -> tuple[list[str
     one data row, every row has as many fields as the header, every value is a
     finite number, no column is unknown or duplicated.
     """
-    p = Path(path)
-    label = str(path)
-    if not p.exists():
-        raise CycleError("file does not exist", label)
-    if p.is_dir():
-        raise CycleError("is a directory, expected a CSV file", label)
-    try:
-        text = p.read_bytes().decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise CycleError(f"not UTF-8 text (byte {exc.start})", label) from None
+    text, label = read_text(path, CycleError, "a CSV file")
     if not text.strip():
         raise CycleError("file is empty", label)
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]

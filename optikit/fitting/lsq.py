@@ -222,10 +222,10 @@ def fit_lsq(data: LossData, weights: str = "efficiency", polish: str = "none", s
         scale = np.where(dead, 1.0, scale)
     j = a_w / scale
     try:
-        u, rnorm = nnls(j, y_w)
+        u, _ = nnls(j, y_w)
         status, success = "optimal", True
     except RuntimeError as exc:  # iteration limit of the active-set method
-        u, rnorm = np.zeros(j.shape[1]), float(np.linalg.norm(y_w))
+        u = np.zeros(j.shape[1])
         status, success = "failed", False
         notes.append(f"nnls: {exc}")
     resid = j @ u - y_w

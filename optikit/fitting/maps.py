@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from optikit.io import read_text
+
 from optikit.errors import MapError, did_you_mean
 
 __all__ = [
@@ -166,16 +168,7 @@ def _read_table(path, allowed: tuple[str, ...], required: tuple[str, ...], blank
     :class:`MapError`, except that the columns in ``blank_ok`` may hold blank
     cells (read as NaN; they are informational and never used).
     """
-    p = Path(path)
-    label = str(path)
-    if not p.exists():
-        raise MapError("file does not exist", label)
-    if p.is_dir():
-        raise MapError("is a directory, expected a CSV file", label)
-    try:
-        text = p.read_bytes().decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise MapError(f"not UTF-8 text (byte {exc.start})", label) from None
+    text, label = read_text(path, MapError, "a CSV file")
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise MapError("file is empty", label)

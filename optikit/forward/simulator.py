@@ -172,7 +172,6 @@ class ForwardModel:
     def __init__(self, problem: Problem, shift_map: ShiftMap | None = None, split_map: SplitMap | None = None):
         self.problem = problem
         self.backward = BackwardModel(problem)
-        pt = problem.powertrain
         if shift_map is None:
             shift_map = default_shift_map(problem)
         if not isinstance(shift_map, ShiftMap):
@@ -231,7 +230,6 @@ class ForwardModel:
         dt = D["dt_s"]
         vr0, vr1, grade = ref[0], ref[1], ref[2]
         v = S["speed_mps"]
-        k_m = truck.rotating_mass_factor * mass
 
         # --- reference
         a_ref = (vr1 - vr0) / dt

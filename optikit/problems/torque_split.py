@@ -902,6 +902,10 @@ def outer_nlp(model: BackwardModel, preps, weights, var_params, x0, lbx, ubx, in
                        {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": int(max_iter),
                         "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 2,
                         "ipopt.acceptable_obj_change_tol": 1e-8, "ipopt.sb": "yes",
+                        # J* varies by ~1e-3 kWh/km per unit ratio: scaled up so that the barrier terms do
+                        # not outweigh it (unscaled, IPOPT walked uphill towards the box centre)
+                        "ipopt.obj_scaling_factor": 1e3, "ipopt.mu_strategy": "adaptive",
+                        "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,
                         "ipopt.hessian_approximation": "limited-memory",
                         "ipopt.limited_memory_max_history": 6})
     sol = solver(x0=list(x0), lbx=list(lbx), ubx=list(ubx), lbg=0.0, ubg=np.inf)

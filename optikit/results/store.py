@@ -22,8 +22,9 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
+
+from optikit.io import jsonable
 
 __all__ = ["RunWriter", "default_results_dir", "versions"]
 
@@ -51,25 +52,6 @@ def _git_commit() -> str | None:
         return res.stdout.strip() or None
     except Exception:  # noqa: BLE001
         return None
-
-
-def _jsonable(obj: Any):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if np.isfinite(f) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 class RunWriter:
@@ -110,7 +92,7 @@ class RunWriter:
 
     def write_json(self, name: str, obj: Any) -> Path:
         p = self.file(name)
-        p.write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=False))
+        p.write_text(json.dumps(jsonable(obj), indent=2, allow_nan=False))
         return p
 
     def write_table(self, name: str, df: pd.DataFrame) -> Path:
@@ -136,7 +118,7 @@ class RunWriter:
             "versions": versions(),
             **self.meta,
         }
-        (self.tmp / "meta.json").write_text(json.dumps(_jsonable(meta), indent=2, allow_nan=False))
+        (self.tmp / "meta.json").write_text(json.dumps(jsonable(meta), indent=2, allow_nan=False))
         os.rename(self.tmp, self.final)
         self.path = self.final
         return False

@@ -65,6 +65,7 @@ import pandas as pd
 
 from optikit.config import (SECTION_CLASSES, Inverter, Motor, Problem, field_info, from_mapping, load_problem,
                             problem_from_dict)
+from optikit.io import jsonable
 from optikit.errors import ConfigError, InputError, SimulationError, did_you_mean
 from optikit.sweep.progress import Progress
 from optikit.sweep.spec import CycleSpec, SweepSpec, canonical_value, design_points, load_sweep
@@ -710,7 +711,7 @@ class SweepStore:
         for name, src in copies.items():
             if src and Path(src).is_file():
                 self._atomic_bytes(self.path / name, Path(src).read_bytes())
-        self._atomic_bytes(self.meta_path, json.dumps(_jsonable(meta), indent=2).encode())
+        self._atomic_bytes(self.meta_path, json.dumps(jsonable(meta), indent=2).encode())
 
     def _atomic_bytes(self, dest: Path, data: bytes) -> None:
         tmp = dest.parent / f".tmp-{uuid.uuid4().hex}-{dest.name}"
@@ -826,21 +827,6 @@ def _versions() -> dict:
     return out
 
 
-def _jsonable(obj: Any):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, (Path, _dt.date, _dt.datetime, _dt.time)):
-        return str(obj)
-    return obj
-
-
 # --------------------------------------------------------------------------
 # The plan: everything checked, nothing written
 # --------------------------------------------------------------------------
@@ -932,7 +918,7 @@ def plan_sweep(spec: SweepSpec | str | Path, *, results_dir: str | Path | None =
 
     sources = _load_cycles(spec, base)
     cycles = {c.label: c for c in sources}
-    context = _sha(json.dumps(_jsonable({"action": spec.action, "options": opts, "base": base.raw,
+    context = _sha(json.dumps(jsonable({"action": spec.action, "options": opts, "base": base.raw,
                                          "custom": getattr(action, "__qualname__", None)}), sort_keys=True))
     points = []
     if spec.action == "optimise":
@@ -943,7 +929,7 @@ def plan_sweep(spec: SweepSpec | str | Path, *, results_dir: str | Path | None =
         cyc_iter = [(c.label, c.fingerprint) for c in sources]
     for label, cfp in cyc_iter:
         for d in designs:
-            pid = _sha(json.dumps(_jsonable({"context": context, "cycle": cfp, "params": d}), sort_keys=True))[:16]
+            pid = _sha(json.dumps(jsonable({"context": context, "cycle": cfp, "params": d}), sort_keys=True))[:16]
             points.append(Point(index=len(points), point_id=pid, cycle=label, values=d))
     root = Path(results_dir) if results_dir is not None else default_results_dir()
     return SweepPlan(spec=spec, base=base, params=params, cycles=cycles, points=points, context=context,

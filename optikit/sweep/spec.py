@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from optikit.errors import ConfigError, did_you_mean
+from optikit.io import read_text
 
 __all__ = [
     "ACTIONS",
@@ -451,15 +452,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
         Missing or unreadable file, invalid TOML, or any error of :func:`sweep_from_dict`.
     """
     p = Path(path)
-    label = str(path)
-    if not p.exists():
-        raise ConfigError("file does not exist", label)
-    if p.is_dir():
-        raise ConfigError("is a directory, expected a sweep TOML file", label)
+    text, label = read_text(path, ConfigError, "a sweep TOML file")
     try:
-        data = tomllib.loads(p.read_bytes().decode("utf-8-sig"))
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"not UTF-8 text (byte {exc.start})", label) from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"invalid TOML: {exc}", label) from None
     return sweep_from_dict(data, label, base_dir=p.parent)

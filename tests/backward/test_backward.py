@@ -1,11 +1,10 @@
 """Backward model: energy balances, exact gradients, properties, feasibility reporting."""
 
-import dataclasses
 
 import casadi as ca
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from optikit.backward import BackwardModel, OUTPUTS
 from optikit.backward.api import load_problem_cycle, simulate
