@@ -132,7 +132,8 @@ def replay_forward(problem: Problem, result: OptimisationResult, mod=None, cycle
         v = o["validation"]
         rows.append({"label": o["label"], "role": o.get("role", "optimisation"), "cycle": o["cycle"].name,
                      "optimum": bool(o["optimum"]), "params": o.get("params"),
-                     "backward_kwh_per_km": v["backward"]["kwh_per_km"], "forward_kwh_per_km": v["forward"]["kwh_per_km"],
+                     "backward_kwh_per_km": v["backward"]["kwh_per_km"],
+                     "forward_kwh_per_km": v["forward"]["kwh_per_km"],
                      "energy_gap_pct": v["energy_gap_pct"], "passed": v["passed"], "status": v["status"],
                      "forward_status": v["forward"]["status"], "tracking": v["tracking"], "time_s": o["time_s"]})
     opt_rows = [r for r in rows if r["optimum"] and r["role"] == "optimisation"]
@@ -226,8 +227,8 @@ def _plots(result: OptimisationResult, folder: Path, mod=None) -> list[Path]:
                                                   result.baseline.get("kwh_per_km")), xlabel="gear ratio [-]"))
     if result.study == "two-speed" and ex.get("shift_map") is not None and ts is not None:
         g = ts["ctrl_gear"].to_numpy()
+        r1, r2 = result.design["gear_ratio"], result.design["gear_ratio_2"]
         out.append(plots.shift_map_figure(ex["shift_map"], ts["speed_mps"].to_numpy(), ts["accel_mps2"].to_numpy(),
                                           np.asarray(g, dtype=int), folder / "shift_map.png",
-                                          title=f"shift map over the optimal gears ({result.design['gear_ratio']:.3f} / "
-                                                f"{result.design['gear_ratio_2']:.3f})"))
+                                          title=f"shift map over the optimal gears ({r1:.3f} / {r2:.3f})"))
     return out

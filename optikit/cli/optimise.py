@@ -59,11 +59,13 @@ def run(args) -> int:
         print(f"baseline   {b:.5f} kWh/km ({', '.join(f'{k} = {_fmt(v)}' for k, v in res.baseline['design'].items())})"
               f", saving {100 * (1 - res.objective_kwh_per_km / b):.3f} %")
     cmp_ = d.get("comparison")
-    if cmp_:
-        for k in ("single_speed_kwh_per_km", "thesis_kwh_per_km", "saving_vs_single_speed_pct",
-                  "saving_vs_thesis_pct", "shifts_per_km", "shift_map_kwh_per_km", "shift_map_kept_backward_pct"):
-            if cmp_.get(k) is not None:
-                print(f"  {k:32s} {cmp_[k]:.5g}")
+    if isinstance(cmp_, dict):
+        for k, x in cmp_.items():
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                print(f"  {k:40s} {x:.5g}")
+    elif isinstance(cmp_, list) and cmp_ and all(isinstance(r, dict) for r in cmp_):
+        print("comparison:")
+        _common.print_table([{k: v for k, v in r.items() if not isinstance(v, (dict, list))} for r in cmp_])
     unmet = d.get("unmeetable_steps") or []
     if unmet:
         print(f"excluded   {len(unmet)} step(s) no design within the bounds can follow (see result.json)")

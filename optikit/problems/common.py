@@ -52,7 +52,6 @@ carried by ``mapaccum``) and reports the difference.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -1000,7 +999,7 @@ def evaluate_design(problem: Problem, cycles: list[WeightedCycle], params: dict,
     return float(sum(wc.weight * r.kwh_per_km for wc, r in zip(cycles, res))), res
 
 
-def timeseries_frame(results) -> "pd.DataFrame":
+def timeseries_frame(results):
     """The time series of several backward results, one table with a ``cycle`` column."""
     import pandas as pd
 

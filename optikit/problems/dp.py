@@ -335,8 +335,8 @@ class GearDP:
 
     def all_states(self, costs0, costs1, shift0=None, shift1=None) -> np.ndarray:
         """``V_k`` after every step for one cost sequence, shape (2K, N). [J]"""
-        xs = [np.ascontiguousarray(self._rows(costs0, "costs")[0]), np.ascontiguousarray(self._rows(costs1, "costs")[0]),
-              np.ascontiguousarray(self._shift_rows(shift0, 1)[0]), np.ascontiguousarray(self._shift_rows(shift1, 1)[0])]
+        xs = [np.ascontiguousarray(r[0]) for r in (self._rows(costs0, "costs"), self._rows(costs1, "costs"),
+                                                   self._shift_rows(shift0, 1), self._shift_rows(shift1, 1))]
         f, buf, ev = self._runner(1, True)
         flat = np.zeros(2 * self.K * self.n_pad)
         buf.set_arg(0, memoryview(self._v0))

@@ -68,10 +68,10 @@ import numpy as np
 
 from optikit.config import Problem
 from optikit.errors import ConfigError
-from optikit.problems.common import (OptimisationResult, RatioEvaluator, Requirements, check_study_keys,
-                                     evaluate_design, requirement_margins, requirement_ratio_bounds,
-                                     resolve_cycles, step_label, study_option, timeseries_frame,
-                                     unmeetable_table)
+from optikit.problems.common import (UNMEETABLE_CHOICES, OptimisationResult, RatioEvaluator, Requirements,
+                                     check_study_keys, evaluate_design, requirement_margins,
+                                     requirement_ratio_bounds, resolve_cycles, step_label, study_option,
+                                     timeseries_frame, unmeetable_table)
 
 __all__ = ["solve", "optimise_ratio", "RatioSolution", "single_speed_problem", "feasible_interval", "STUDY_KEYS",
            "Bound"]
@@ -130,7 +130,8 @@ def feasible_interval(evaluator: RatioEvaluator, req: Requirements, step_ok: np.
     hi = Bound(req.ratio_max, "ratio_max")
     cands_lo, cands_hi = [], []
     if grade:
-        cands_lo.append((rb["grade_min"], f"gradeability {req.gradeability_pct:g} % at {req.gradeability_mass_kg:g} kg"))
+        cands_lo.append((rb["grade_min"],
+                         f"gradeability {req.gradeability_pct:g} % at {req.gradeability_mass_kg:g} kg"))
     if top:
         cands_lo.append((rb["top_min"], f"top-speed force at {req.top_speed_kmh:g} km/h"))
         cands_hi.append((rb["top_max"], f"top speed {req.top_speed_kmh:g} km/h (motor speed limit)"))
@@ -207,7 +208,8 @@ def optimise_ratio(evaluator: RatioEvaluator, req: Requirements, *, scan_step: f
     i = int(np.argmin(J))
     if not math.isfinite(J[i]):
         bad = np.flatnonzero(~np.isfinite(evaluator.costs([grid[i]])[0]))
-        msg = f"the exact model finds steps beyond the envelope inside the feasible interval ({step_label(evaluator, int(bad[0]))})"
+        where = step_label(evaluator, int(bad[0]))
+        msg = f"the exact model finds steps beyond the envelope inside the feasible interval ({where})"
         return RatioSolution("failed", None, None, lo, hi, binding=step_label(evaluator, int(bad[0])), message=msg)
     a, b = grid[max(i - 1, 0)], grid[min(i + 1, n - 1)]
     t_scan = time.perf_counter() - t1
@@ -238,12 +240,13 @@ def optimise_ratio(evaluator: RatioEvaluator, req: Requirements, *, scan_step: f
         return RatioSolution("failed", None, None, lo, hi, message="the optimum is beyond the envelope at some step "
                              "of the exact model", scan=scan, nlp=nlp, timings_s=timings)
     if j_x > J[i]:  # the smoothed optimum is worse than the best scan point: keep the exact best
-        nlp["note"] = f"smoothed optimum {x:.6g} ({j_x:.8g}) worse than scan point {grid[i]:.6g} ({J[i]:.8g}): kept the latter"
+        nlp["note"] = (f"smoothed optimum {x:.6g} ({j_x:.8g}) worse than scan point {grid[i]:.6g} ({J[i]:.8g}): "
+                       "kept the latter")
         x, j_x = float(grid[i]), float(J[i])
     return RatioSolution("optimal", x, j_x, lo, hi, scan=scan, nlp=nlp, timings_s=timings)
 
 
-def _unmeetable(evaluator: RatioEvaluator, req: Requirements, mode: str, source):
+def _unmeetable(evaluator: RatioEvaluator, req: Requirements, mode: str):
     """Per-step intervals over the bounds; the unmeetable steps set exempt (or a failure message)."""
     iv = evaluator.intervals(req.ratio_min, req.ratio_max)
     bad = iv["reason"] > 0
@@ -284,11 +287,13 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
     scan_step = study_option(problem, opts, "scan_step", 0.25, lo=1e-3, hi=10.0, lo_open=True)
     eps = study_option(problem, opts, "smooth_eps", 1e-3, lo=0.0, hi=0.1)
     mode = study_option(problem, opts, "unmeetable_steps", "exclude", kind=str)
+    if mode not in UNMEETABLE_CHOICES:
+        raise ConfigError(f"option 'unmeetable_steps': {mode!r} is not one of {', '.join(UNMEETABLE_CHOICES)}", src)
     pr = single_speed_problem(problem)
     wcs = resolve_cycles(pr, cycles)
     ev = RatioEvaluator(pr, wcs, smooth_eps=eps)
     t_setup = time.perf_counter() - t0
-    iv, unmeetable, fail_msg = _unmeetable(ev, req, mode, src)
+    iv, unmeetable, fail_msg = _unmeetable(ev, req, mode)
     if fail_msg:
         return OptimisationResult(STUDY, "infeasible", binding="unmeetable cycle steps", message=fail_msg,
                                   extra={"unmeetable_steps": unmeetable}, timings_s={"total": time.perf_counter() - t0})

@@ -459,7 +459,7 @@ def _efficiency(eta0: float, change: float, rule: str) -> float:
     return 1.0 - (1.0 - eta0) * (1.0 - change)
 
 
-def _thesis_columns(df: pd.DataFrame, thesis_rows, key_col: int = 1) -> pd.DataFrame:
+def _thesis_columns(df: pd.DataFrame, thesis_rows) -> pd.DataFrame:
     t_kwh = [r[2] for r in thesis_rows]
     t_rng = [r[3] for r in thesis_rows]
     df["thesis_kwh_per_km"] = t_kwh
@@ -736,7 +736,12 @@ def optimum_sensitivity(problem: Problem, cycle, names=None, *, rel_step: float 
     names = _check_names(names if names is not None else OPTIMUM_PARAMETERS)
     if "gear_ratio" in names:
         raise ConfigError("parameter 'gear_ratio' is the design variable of the study, not a parameter of it")
+    from optikit.problems.common import COMMON_STUDY_KEYS
+
     pr = gear_ratio.single_speed_problem(problem)
+    # keep the requirements and the gear-ratio keys of [study]; another study's keys do not apply here
+    keep = (*COMMON_STUDY_KEYS, *gear_ratio.STUDY_KEYS)
+    pr = pr.replace(study={k: v for k, v in pr.study.items() if k in keep and k != "kind"})
     res = result if result is not None else gear_ratio.solve(pr, [cycle])
     if not res.success:
         return OptimumSensitivity(status=res.status, notes=[f"the study did not find an optimum: {res.message}"],

@@ -174,16 +174,99 @@ def step_reasons_single(model: BackwardModel, data: np.ndarray, p: np.ndarray, r
     return reason
 
 
-class _SingleNLP:
-    """IPOPT over (s, g) on the smoothed backward model over the cycle set (exact derivatives).
+class ExactGrid:
+    """The exact backward model (SoC carried) over the cycle set for many (s, g) designs at once.
 
-    ``solve(x0, s_bounds, g_bounds)`` with ``s_bounds`` a point fixes ``s``
-    (the trade-off curve); the solver object is built once.
+    One CasADi call per cycle evaluates ``K`` parameter vectors (``totals``
+    mapped over the designs).  A design is feasible when it meets the
+    requirements and no step is beyond an envelope except those no design can
+    follow (``reasons > 0``, subtracted from the model's count of infeasible
+    steps).
     """
 
-    def __init__(self, problem: Problem, wcs, req: Requirements, exempt, smooth_eps: float):
+    def __init__(self, problem: Problem, wcs, req: Requirements, reasons):
+        self.problem = problem
+        self.req = req
+        self.model = BackwardModel(problem)
+        self.preps = [self.model.prepare(wc.cycle) for wc in wcs]
+        self.weights = np.array([wc.weight for wc in wcs])
+        self.dist = [float(pr.data[0] @ pr.data[3]) for pr in self.preps]
+        self.always_inf = [int(np.count_nonzero(r > 0)) for r in reasons]
+        self.n_designs = 0
+
+    def requirement_ok(self, s: float, g: float) -> tuple[bool, dict]:
+        m = {k: float(v) for k, v in requirement_margins(self.problem, self.req,
+                                                        [(self.problem.rear_motor.scaled(s), g)]).items()}
+        return binding_requirement(m) is None, m
+
+    def __call__(self, designs) -> tuple[np.ndarray, np.ndarray]:
+        """(J [kWh/km], feasible) for designs ``[(s, g), ...]``; infeasible ones get J = +inf."""
+        designs = [(float(a), float(b)) for a, b in designs]
+        k = len(designs)
+        self.n_designs += k
+        if k == 0:
+            return np.zeros(0), np.zeros(0, bool)
+        P = np.array([self.model.parameter_vector({"torque_scale": a, "gear_ratio": b}) for a, b in designs]).T
+        J = np.zeros(k)
+        ok = np.array([self.requirement_ok(a, b)[0] for a, b in designs])
+        for prep, w, d, n_always in zip(self.preps, self.weights, self.dist, self.always_inf):
+            f = self.model.totals_function(prep.n_steps).map("designs", "serial", k, [0, 1, 2], [])
+            out = f.call({"soc0": self.problem.battery.soc_initial, "data": prep.data_dm, "ctrl": prep.ctrl_dm,
+                          "p": ca.DM(P)})
+            J += w * np.asarray(out["totals"])[_I_P] / d / J_PER_M_PER_KWH_PER_KM
+            ok &= np.asarray(out["n_infeasible"]).ravel() <= n_always + 0.5
+        return np.where(ok, J, np.inf), ok
+
+
+def _ratio_grid(problem: Problem, req: Requirements, s: float, step: float) -> np.ndarray:
+    lo, hi = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
+    if hi < lo:
+        return np.array([])
+    return np.unique(np.append(np.arange(lo, hi, step), hi))
+
+
+def tradeoff_single(problem: Problem, req: Requirements, scales, grid: ExactGrid, step: float) -> list[dict]:
+    """Optimal ratio and energy at each scale: an exact scan over the ratio (``step``), then ±step at step/25."""
+    coarse = {float(s): _ratio_grid(problem, req, s, step) for s in scales}
+    designs = [(s, g) for s, gs in coarse.items() for g in gs]
+    J, _ = grid(designs)
+    best = {}
+    for (s, g), j in zip(designs, J):
+        if np.isfinite(j) and (s not in best or j < best[s][1]):
+            best[s] = (g, j)
+    fine = []
+    for s, (g, _) in best.items():
+        lo, hi = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
+        fine += [(s, x) for x in np.linspace(max(lo, g - step), min(hi, g + step), 51)]
+    Jf, _ = grid(fine)
+    for (s, g), j in zip(fine, Jf):
+        if np.isfinite(j) and j < best[s][1]:
+            best[s] = (g, j)
+    rows = []
+    for s in map(float, scales):
+        if s in best:
+            rows.append({"torque_scale": s, "gear_ratio": float(best[s][0]), "kwh_per_km": float(best[s][1]),
+                         "status": "optimal", "binding": None, "motor_mass_kg": _motor_mass_kg(problem, s)})
+        else:
+            rows.append(_infeasible_row(problem, req, s, grid))
+    return rows
+
+
+def _infeasible_row(problem: Problem, req: Requirements, s: float, grid: ExactGrid) -> dict:
+    """A curve point without a feasible ratio, with what binds (a requirement, else the cycle)."""
+    lo, hi = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
+    g_best = hi if hi >= lo else lo
+    _, m = grid.requirement_ok(s, g_best)
+    bind = binding_requirement(m) or "cycle traction envelope"
+    return {"torque_scale": float(s), "gear_ratio": None, "kwh_per_km": None, "status": "infeasible",
+            "binding": bind, "motor_mass_kg": _motor_mass_kg(problem, s)}
+
+
+class _SingleNLP:
+    """IPOPT over (s, g) on the smoothed backward model over the cycle set (exact derivatives, SoC carried)."""
+
+    def __init__(self, problem: Problem, wcs, req: Requirements, exempt, smooth_eps: float, max_iter: int = 80):
         model = BackwardModel(problem, smooth_eps=smooth_eps)
-        self.model = model
         x = ca.MX.sym("x", 2)
         p = tsplit.param_expr(model, {}, {"torque_scale": x[0], "gear_ratio": x[1]})
         obj = 0.0
@@ -191,8 +274,8 @@ class _SingleNLP:
         t_scale = problem.rear_motor.max_torque_nm
         for wc, ex in zip(wcs, exempt):
             prep = model.prepare(wc.cycle)
-            n = prep.n_steps
-            Y, totals, _ = model.cycle_function(n)(problem.battery.soc_initial, prep.data_dm, prep.ctrl_dm, p)
+            Y, totals, _ = model.cycle_function(prep.n_steps)(problem.battery.soc_initial, prep.data_dm,
+                                                              prep.ctrl_dm, p)
             dist = float(prep.data[0] @ prep.data[3])
             obj = obj + wc.weight * totals[_I_P] / dist / J_PER_M_PER_KWH_PER_KM
             keep = np.flatnonzero((prep.data[4] > 0) & ~ex)
@@ -202,116 +285,76 @@ class _SingleNLP:
         marg = requirement_margins(problem, req, [(problem.rear_motor.scaled(x[0]), x[1])])
         cons += [marg["top_speed_overspeed_rad_s"] / 100.0, marg["top_speed_force_n"] / 1e4,
                  marg["gradeability_force_n"] / 1e4]
-        self.g = ca.vertcat(*cons)
-        self.solver = ca.nlpsol("sizing_single", "ipopt", {"x": x, "f": obj, "g": self.g},
-                                {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 200,
-                                 "ipopt.tol": 1e-9, "ipopt.sb": "yes"})
-        self.n_solves = 0
+        self.solver = ca.nlpsol("sizing_single", "ipopt", {"x": x, "f": obj, "g": ca.vertcat(*cons)},
+                                {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
+                                 "ipopt.tol": 1e-8, "ipopt.sb": "yes", "ipopt.obj_scaling_factor": 1e3,
+                                 "ipopt.mu_strategy": "adaptive"})
 
     def solve(self, x0, s_bounds, g_bounds) -> dict:
-        self.n_solves += 1
         sol = self.solver(x0=list(x0), lbx=[s_bounds[0], g_bounds[0]], ubx=[s_bounds[1], g_bounds[1]], lbg=0.0,
                           ubg=np.inf)
         st = self.solver.stats()
-        return {"x": np.asarray(sol["x"]).ravel(), "f": float(sol["f"]), "return_status": st.get("return_status"),
-                "success": bool(st.get("success")), "iterations": st.get("iter_count")}
+        return {"x": [float(v) for v in np.asarray(sol["x"]).ravel()], "f": float(sol["f"]),
+                "return_status": st.get("return_status"), "success": bool(st.get("success")),
+                "iterations": st.get("iter_count")}
 
 
-def _exact_single(problem: Problem, wcs, s: float, g: float):
-    """Exact weighted kWh/km, the results and the number of infeasible steps at (s, g)."""
-    j, res = evaluate_design(problem, wcs, {"torque_scale": s, "gear_ratio": g})
-    return j, res
+def compass(grid: ExactGrid, x0, j0: float, h0, bounds, h_min=(1e-3, 1e-3), max_polls: int = 200):
+    """Exact compass search on J(s, g) from ``x0``: poll ±h on each axis, move to the best, halve when none is better.
+
+    Stops when both steps are below ``h_min``: no neighbour at that resolution is better.
+    """
+    x, j = np.asarray(x0, float), float(j0)
+    h = np.asarray(h0, float)
+    polls = 0
+    while polls < max_polls and np.any(h >= np.asarray(h_min)):
+        cand = []
+        for i in range(2):
+            for sgn in (-1.0, 1.0):
+                y = x.copy()
+                y[i] = min(max(y[i] + sgn * h[i], bounds[i][0]), bounds[i][1])
+                if not np.allclose(y, x):
+                    cand.append(y)
+        polls += 1
+        J, _ = grid([tuple(c) for c in cand])
+        k = int(np.argmin(J)) if len(J) else -1
+        if k >= 0 and J[k] < j - 1e-12:
+            x, j = cand[k], float(J[k])
+        else:
+            h = h / 2.0
+    return x, j, {"polls": polls, "final_step": h.tolist()}
 
 
-def _ratio_scan(problem: Problem, wcs, req: Requirements, exempt, s: float, step: float):
-    """Exact objective on a ratio grid at scale ``s`` (one mapped call per cycle); infeasible points +inf."""
-    model = BackwardModel(problem)
-    lim = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
-    lo, hi = lim
-    if hi < lo:
-        return np.array([]), np.array([])
-    grid = np.unique(np.append(np.arange(lo, hi, step), hi))
-    J = np.zeros(grid.size)
-    ok = np.ones(grid.size, bool)
-    for i, g in enumerate(grid):
-        m = requirement_margins(problem, req, [(problem.rear_motor.scaled(s), g)])
-        if binding_requirement({k: float(v) for k, v in m.items()}) is not None:
-            ok[i] = False
-    P = np.array([model.parameter_vector({"torque_scale": s, "gear_ratio": g}) for g in grid]).T
-    for wc, ex in zip(wcs, exempt):
-        prep = model.prepare(wc.cycle)
-        n = prep.n_steps
-        f = model.cycle_function(n).map("ratios", "serial", grid.size, [0, 1, 2], [])
-        Y, totals, _ = f(problem.battery.soc_initial, prep.data_dm, prep.ctrl_dm, ca.DM(P))
-        Y = np.asarray(Y)
-        totals = np.asarray(totals)
-        dist = float(prep.data[0] @ prep.data[3])
-        J += wc.weight * totals[_I_P] / dist / J_PER_M_PER_KWH_PER_KM
-        inf = Y[_I_INF].reshape(grid.size, n) > 0.5
-        ok &= ~np.any(inf[:, ~ex], axis=1)
-    return grid, np.where(ok, J, np.inf)
-
-
-def tradeoff_single(problem: Problem, wcs, req: Requirements, scales, o: dict, nlp: _SingleNLP, exempt) -> list[dict]:
-    """Optimal ratio and energy at each scale (ratio scan, then IPOPT in the ratio with s fixed)."""
-    rows = []
-    for s in scales:
-        grid, J = _ratio_scan(problem, wcs, req, exempt, s, o["ratio_scan_step"])
-        if grid.size == 0 or not np.isfinite(J).any():
-            rows.append(_infeasible_row(problem, req, s, grid))
-            continue
-        i = int(np.argmin(J))
-        lim = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(s)])[0]
-        g_lo = grid[max(i - 1, 0)]
-        g_hi = grid[min(i + 1, grid.size - 1)]
-        r = nlp.solve((s, grid[i]), (s, s), (max(g_lo, lim[0]), min(g_hi, lim[1])))
-        g = float(r["x"][1]) if r["success"] else float(grid[i])
-        j, res = _exact_single(problem, wcs, s, g)
-        if not r["success"] or not _feasible(res, wcs, exempt) or j > J[i]:
-            g, j = float(grid[i]), float(J[i])  # the exact scan point is better (or the NLP failed there)
-        rows.append({"torque_scale": float(s), "gear_ratio": g, "kwh_per_km": j, "status": "optimal",
-                     "binding": None, "motor_mass_kg": _motor_mass_kg(problem, s), "nlp": r["return_status"]})
-    return rows
-
-
-def _feasible(res, wcs, exempt) -> bool:
-    for r, ex in zip(res, exempt):
-        inf = r.timeseries["infeasible"].to_numpy()
-        if np.any(inf & ~ex):
-            return False
-    return True
-
-
-def _infeasible_row(problem: Problem, req: Requirements, s: float, grid) -> dict:
-    """A curve point without a feasible ratio, with what binds."""
-    m_s = problem.rear_motor.scaled(s)
-    lim = tsplit.ratio_limits(problem, req, [m_s])[0]
-    g_best = lim[1] if lim[1] >= lim[0] else lim[0]
-    marg = {k: float(v) for k, v in requirement_margins(problem, req, [(m_s, g_best)]).items()}
-    bind = binding_requirement(marg) or "cycle traction envelope"
-    return {"torque_scale": float(s), "gear_ratio": None, "kwh_per_km": None, "status": "infeasible",
-            "binding": bind, "motor_mass_kg": _motor_mass_kg(problem, s)}
-
-
-def solve_single_joint(problem: Problem, wcs, req: Requirements, o: dict, curve: list[dict], nlp: _SingleNLP,
-                       exempt):
-    """IPOPT over (s, g) from the best curve point; the exact evaluation decides against the curve's best."""
+def solve_single_joint(problem: Problem, wcs, req: Requirements, o: dict, curve: list[dict], grid: ExactGrid,
+                       exempt, scales):
+    """IPOPT over (s, g) around the best curve point, then an exact compass search from the better of the two."""
     feas = [r for r in curve if r["status"] == "optimal"]
     best = min(feas, key=lambda r: r["kwh_per_km"])
-    r = nlp.solve((best["torque_scale"], best["gear_ratio"]), (o["scale_min"], o["scale_max"]),
-                  (req.ratio_min, req.ratio_max))
-    s, g = (float(v) for v in r["x"])
-    out = {"nlp": r, "from_curve": {"torque_scale": best["torque_scale"], "gear_ratio": best["gear_ratio"],
-                                    "kwh_per_km": best["kwh_per_km"]}}
-    if r["success"]:
-        j, res = _exact_single(problem, wcs, s, g)
-        m = {k: float(v) for k, v in requirement_margins(problem, req, [(problem.rear_motor.scaled(s), g)]).items()}
-        if _feasible(res, wcs, exempt) and binding_requirement(m) is None and j <= best["kwh_per_km"]:
-            return s, g, j, res, out
-    out["kept_curve_point"] = True
-    s, g = best["torque_scale"], best["gear_ratio"]
-    j, res = _exact_single(problem, wcs, s, g)
-    return s, g, j, res, out
+    ds = float(scales[1] - scales[0]) if len(scales) > 1 else 0.1
+    s_b = (max(o["scale_min"], best["torque_scale"] - ds), min(o["scale_max"], best["torque_scale"] + ds))
+    lo, hi = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(o["scale_max"])])[0]
+    g_b = (max(req.ratio_min, best["gear_ratio"] - o["ratio_scan_step"]),
+           min(hi, best["gear_ratio"] + o["ratio_scan_step"]))
+    x0, j0 = (best["torque_scale"], best["gear_ratio"]), best["kwh_per_km"]
+    t0 = time.perf_counter()
+    if problem.powertrain.blending == "serial":
+        # the serial rule switches to all-regenerative braking once the motor can take the whole demand:
+        # J(s, g) steps at every such switch, so a gradient method has nothing to follow
+        r = {"return_status": "not run: objective discontinuous in (s, g) under serial blending"}
+    else:
+        nlp = _SingleNLP(problem, wcs, req, exempt, o["smooth_eps"])
+        r = nlp.solve(x0, s_b, g_b)
+        (j_n,), _ = grid([tuple(r["x"])])
+        r["exact_kwh_per_km"] = float(j_n) if np.isfinite(j_n) else None
+        if np.isfinite(j_n) and j_n < j0:
+            x0, j0 = tuple(r["x"]), float(j_n)
+    t_nlp = time.perf_counter() - t0
+    x, j, cs = compass(grid, x0, j0, (ds / 2.0, o["ratio_scan_step"] / 2.0),
+                       [(o["scale_min"], o["scale_max"]), (req.ratio_min, hi)])
+    info = {"nlp": r, "nlp_time_s": t_nlp, "compass": cs,
+            "from_curve": {k: best[k] for k in ("torque_scale", "gear_ratio", "kwh_per_km")},
+            "compass_start": "IPOPT point" if x0 != (best["torque_scale"], best["gear_ratio"]) else "curve point"}
+    return float(x[0]), float(x[1]), j, info
 
 
 # ----------------------------------------------------------------------------
@@ -436,15 +479,21 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
 
 
 def _baseline(problem: Problem, wcs) -> dict:
+    """The problem's own design (s = 1) with its own controllers (equal split, shift speed), exact."""
+    from optikit.backward.api import simulate
+
     pt = problem.powertrain
-    params = {"torque_scale": 1.0, "gear_ratio": pt.gear_ratio}
+    design = {"torque_scale": pt.torque_scale, "gear_ratio": pt.gear_ratio}
     if pt.layout == "dual":
-        params.update(front_torque_scale=1.0, front_gear_ratio=pt.front_gear_ratio)
-    j, res = evaluate_design(problem, wcs, params)
-    return {"design": params, "kwh_per_km": j, "control": "the model's defaults (equal split / first gear)"
-            if pt.layout != "single" else "single ratio",
-            "per_cycle": [{"cycle": r.cycle_name, "kwh_per_km": r.kwh_per_km,
-                           "infeasible_steps": r.summary["infeasible_steps"]} for r in res]}
+        design["front_gear_ratio"] = pt.front_gear_ratio
+    if pt.layout == "two-speed":
+        design.update(gear_ratio_2=pt.gear_ratio_2, shift_speed_kmh=pt.shift_speed_kmh)
+    rows = []
+    for wc in wcs:
+        r = simulate(problem, wc.cycle)
+        rows.append({"cycle": wc.name, "kwh_per_km": r.kwh_per_km, "infeasible_steps": r.summary["infeasible_steps"]})
+    return {"design": design, "kwh_per_km": float(sum(wc.weight * r["kwh_per_km"] for wc, r in zip(wcs, rows))),
+            "per_cycle": rows}
 
 
 def _no_feasible_point(curve, o, req, problem, t0, stats, extra) -> OptimisationResult:
@@ -472,17 +521,16 @@ def _solve_single(problem, wcs, req, o, scales, t0) -> OptimisationResult:
                                           f"'{r0['cycle']}' t = {r0['time_s']:g} s: {r0['reason']})",
                                   extra={"unmeetable_steps": unmeet})
     t1 = time.perf_counter()
-    nlp = _SingleNLP(problem, wcs, req, exempt, o["smooth_eps"])
-    t_build = time.perf_counter() - t1
-    curve = tradeoff_single(problem, wcs, req, scales, o, nlp, exempt)
-    t_curve = time.perf_counter() - t1 - t_build
-    stats = {"curve_points": len(curve), "nlp_solves": nlp.n_solves}
+    grid = ExactGrid(problem, wcs, req, reasons)
+    curve = tradeoff_single(problem, req, scales, grid, o["ratio_scan_step"])
+    t_curve = time.perf_counter() - t1
+    stats = {"curve_points": len(curve), "exact_designs_evaluated": grid.n_designs}
     if not any(r["status"] == "optimal" for r in curve):
         return _no_feasible_point(curve, o, req, problem, t0, stats, {"unmeetable_steps": unmeet})
-    s, g, j, res, joint = solve_single_joint(problem, wcs, req, o, curve, nlp, exempt)
-    stats.update({"joint_nlp": {k: v for k, v in joint["nlp"].items() if k != "x"},
-                  "from_curve": joint["from_curve"], "kept_curve_point": joint.get("kept_curve_point", False),
-                  "nlp_solves": nlp.n_solves})
+    s, g, j_grid, joint = solve_single_joint(problem, wcs, req, o, curve, grid, exempt, scales)
+    stats.update({"joint": joint, "exact_designs_evaluated": grid.n_designs})
+    j, res = evaluate_design(problem, wcs, {"torque_scale": s, "gear_ratio": g})
+    stats["exact_check_kwh_per_km"] = j - j_grid  # the same model: ~0
     params = {"torque_scale": s, "gear_ratio": g}
     design_problem = scaled_problem(problem, s, gear_ratio=g)
     marg = {k: float(v) for k, v in requirement_margins(problem, req, [(problem.rear_motor.scaled(s), g)]).items()}
@@ -495,7 +543,7 @@ def _solve_single(problem, wcs, req, o, scales, t0) -> OptimisationResult:
         STUDY, "optimal", design={"torque_scale": s, "gear_ratio": g, "motor_mass_kg": _motor_mass_kg(problem, s),
                                   "layout": "single"},
         objective_kwh_per_km=j, baseline=baseline, constraint_activity=activity, solver_stats=stats,
-        timings_s={"nlp_build": t_build, "tradeoff": t_curve, "total": time.perf_counter() - t0},
+        timings_s={"tradeoff": t_curve, "joint": time.perf_counter() - t1 - t_curve, "total": time.perf_counter() - t0},
         extra={"tradeoff": curve, "problem": design_problem, "params": params, "timeseries": timeseries_frame(res),
                "per_cycle": per_cycle, "unmeetable_steps": unmeet,
                "saving_vs_baseline_pct": 100.0 * (1.0 - j / baseline["kwh_per_km"]), "_cycles": wcs})

@@ -1043,6 +1043,8 @@ def optimise_split(problem: Problem, wcs, req: Requirements, *, optimise_ratios:
             return ca.vertcat(marg["top_speed_overspeed_rad_s"] / 100.0, marg["top_speed_force_n"] / 1e4,
                               marg["gradeability_force_n"] / 1e4, cycle_constraints(model, preps, exempt, p))
 
+        # a hair inside the box: at the top-speed bound a motor turns exactly at its limit at 85 km/h
+        lim = [(lo, hi - 1e-7 * abs(hi)) for lo, hi in lim]
         try:
             xo, st, hist = outer_nlp(model, preps, weights, [("front_gear_ratio",), ("gear_ratio",)], (gf, gr),
                                      [lim[0][0], lim[1][0]], [lim[0][1], lim[1][1]],
@@ -1058,14 +1060,14 @@ def optimise_split(problem: Problem, wcs, req: Requirements, *, optimise_ratios:
                                  math.nan, status, None,
                                  f"IPOPT on the ratios stopped: {st.get('return_status')} (best scan point: front "
                                  f"{gf:.4f}, rear {gr:.4f}, {J:.5f} kWh/km)", margins_at(*xo), stats, scan, unmeet)
-        if binding_requirement(margins_at(*xo)) is None:
-            sps_n, J_n = inner(float(xo[0]), float(xo[1]))
-            if all(s.feasible.all() for s in sps_n) and J_n <= J:
-                gf, gr = float(xo[0]), float(xo[1])
-            else:
-                st["kept_scan_point"] = True
+        # the best feasible point IPOPT evaluated (its last iterate may sit a rounding error outside)
+        ok = [h for h in hist if h["feasible"] and binding_requirement(margins_at(*h["x"])) is None]
+        h_best = min(ok, key=lambda h: h["kwh_per_km"], default=None)
+        if h_best is not None and h_best["kwh_per_km"] <= J:
+            gf, gr = (float(v) for v in h_best["x"])
+            st["chosen"] = "best feasible IPOPT iterate"
         else:
-            st["kept_scan_point"] = True
+            st["chosen"] = "scan point"
     p = model.parameter_vector({**base, "front_gear_ratio": gf, "gear_ratio": gr})
     sps = [optimal_split(ev, pr, p, grid_points=grid_points, exempt=ex, keep_candidates=keep_candidates)
            for pr, ex in zip(preps, exempt)]

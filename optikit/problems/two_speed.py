@@ -109,8 +109,8 @@ import numpy as np
 from optikit.config import Problem
 from optikit.controllers import ShiftMap, pwl_weights, shift_decision
 from optikit.errors import ConfigError
-from optikit.problems.common import (J_PER_KWH, OptimisationResult, RatioEvaluator, Requirements, WeightedCycle,
-                                     check_study_keys, evaluate_design, requirement_margins,
+from optikit.problems.common import (J_PER_KWH, UNMEETABLE_CHOICES, OptimisationResult, RatioEvaluator,
+                                     Requirements, check_study_keys, evaluate_design, requirement_margins,
                                      requirement_ratio_bounds, resolve_cycles, step_label, study_option,
                                      timeseries_frame, unmeetable_table)
 from optikit.problems.dp import DPResult, GearDP
@@ -636,6 +636,9 @@ def _options(problem: Problem, opts: dict) -> dict:
                           f"[0, 50] km/h, got {hy!r}", problem.source or None)
     o["map_hysteresis_kmh"] = tuple(float(x) for x in hy)
     o["unmeetable_steps"] = study_option(problem, opts, "unmeetable_steps", "exclude", kind=str)
+    if o["unmeetable_steps"] not in UNMEETABLE_CHOICES:
+        raise ConfigError(f"option 'unmeetable_steps': {o['unmeetable_steps']!r} is not one of "
+                          f"{', '.join(UNMEETABLE_CHOICES)}", problem.source or None)
     bp = opts.get("map_accel_breakpoints_mps2", problem.study.get("map_accel_breakpoints_mps2",
                                                                   DEFAULTS["map_accel_breakpoints_mps2"]))
     src = problem.source or None
@@ -700,7 +703,6 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
     """
     t0 = time.perf_counter()
     o, req, pr1, wcs, ev = _setup(problem, cycles, opts)
-    src = problem.source or None
     t_setup = time.perf_counter() - t0
     # unmeetable steps
     iv = ev.intervals(req.ratio_min, req.ratio_max)

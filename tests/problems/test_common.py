@@ -11,7 +11,7 @@ import pytest
 from optikit.backward import BackwardModel
 from optikit.backward.api import load_problem_cycle
 from optikit.cli import main
-from optikit.config import default_problem, load_problem, problem_from_dict
+from optikit.config import default_problem
 from optikit.data.cycle import Cycle
 from optikit.errors import ConfigError
 from optikit.problems import SOLVERS, solver_for

@@ -320,6 +320,20 @@ def test_cli_runs_and_writes(tmp_path, capsys, _results_in_tmp):
             "operating_points.png", "battery_power_profile.csv", "summary.json"} <= files
 
 
+def test_cli_gear_ratio_problem_gets_the_optimum(tmp_path, capsys):
+    toml = tmp_path / "gr.toml"
+    toml.write_text('[problem]\nname = "gr"\ncycle = "vecto2015_urban_delivery"\n[study]\nkind = "gear-ratio"\n'
+                    'gradeability_pct = 12\n')
+    rc = main(["sensitivity", str(toml), "--head", "600", "--no-check", "--no-write", "--json",
+               "--params", "mass_kg,k_c"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["parameter"] for r in out["elasticities"]] == ["mass_kg", "k_c"]
+    opt = out["optimum"]
+    assert opt["status"] == "optimal" and 2.0 <= opt["ratio"] <= 15.0
+    assert all("ratio_elasticity_resolve" not in r for r in opt["table"])
+
+
 @pytest.mark.parametrize("args, match", [
     (["--params", "mass,rolling_resistance"], "did you mean 'mass_kg'"),
     (["--sweep", "mass_kg=-5"], "mass_kg' = -5 kg is outside the physical range"),

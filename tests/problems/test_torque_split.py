@@ -1,0 +1,201 @@
+"""Torque-split study: the per-step optimum against a dense grid, the split map, the ratios, bad input."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pandas as pd
+import pytest
+
+from optikit.backward.api import load_problem_cycle
+from optikit.backward.model import BackwardModel, output_index
+from optikit.config import problem_from_dict
+from optikit.controllers import MODE_BOTH, MODE_FRONT, MODE_REAR, SplitMap
+from optikit.errors import ConfigError
+from optikit.problems import torque_split as ts
+from optikit.problems.common import Requirements, resolve_cycles
+
+I_P = output_index("battery_power_w")
+I_INF = output_index("infeasible")
+I_SOC = output_index("soc")
+
+
+def dual_problem(study=None, **powertrain):
+    pt = {"layout": "dual", "motor": "elfa-160", "inverter": "skim304gd12t4d", **powertrain}
+    return problem_from_dict({"problem": {"cycle": "carculator_truck40t_urban_delivery"}, "powertrain": pt,
+                              "study": {"kind": "torque-split", **(study or {})}}, "<test>")
+
+
+@pytest.fixture(scope="module")
+def head():
+    return load_problem_cycle(dual_problem(), "carculator_truck40t_urban_delivery").head(300)
+
+
+def dense_grid_minimum(problem, cycle, soc_start, p, step=0.001):
+    """Per-step minimum of battery power over every mode and a dense grid of shares (brute force). [W]
+
+    Written independently of the study's search: the model's step function with
+    the controls (share, share, front on, rear on), mapped over steps × candidates.
+    """
+    model = BackwardModel(problem)
+    data = model.cycle_data(cycle)
+    n = data.shape[1]
+    soc, d, u, f_on, r_on = ca.SX.sym("soc"), ca.SX.sym("d", 5), ca.SX.sym("u"), ca.SX.sym("f"), ca.SX.sym("r")
+    pp = ca.SX.sym("p", len(model.param_names))
+    _, y = model.step_function(soc, d, ca.vertcat(0, u, u, f_on, r_on), pp)
+    bad = ca.logic_or(y[output_index("traction_torque_margin_nm")] < -1e-6, y[output_index("overspeed_margin_rad_s")] < 0)
+    h = ca.Function("h", [soc, d, u, f_on, r_on, pp], [ca.if_else(bad, ca.inf, y[I_P])])
+    shares = np.arange(0.0, 1.0 + step / 2, step)
+    cands = [(s, 1.0, 1.0) for s in shares] + [(1.0, 1.0, 0.0), (0.0, 0.0, 1.0)]
+    k = len(cands)
+    g = h.map("steps", "serial", n, [5], []).map("cands", "serial", k, [0, 1, 5], [])
+    u_c, f_c, r_c = (ca.DM([[c[i] for c in cands]]) for i in range(3))
+    u_all, f_all, r_all = (ca.repmat(x, n, 1).reshape((1, n * k)) for x in (u_c, f_c, r_c))
+    P = np.asarray(g(ca.DM(soc_start).T, ca.DM(data), u_all, f_all, r_all, ca.DM(p))).reshape(k, n)
+    if not problem.powertrain.decouple_idle_motor:  # an idle motor keeps spinning: its speed limit applies
+        P[:, ts._idle_overspeed(model, data, p)] = np.inf
+    return P.min(axis=0)
+
+
+@pytest.mark.parametrize("decouple", [True, False])
+def test_per_step_optimum_within_dense_grid(head, decouple):
+    # different ratios front/rear so that the optimum is not the symmetric split
+    pr = dual_problem(decouple_idle_motor=decouple, front_gear_ratio=9.0, gear_ratio=6.5)
+    ev = ts.evaluator_for(pr)
+    prep = ev.model.prepare(head)
+    p = ev.model.parameter_vector()
+    sp = ts.optimal_split(ev, prep, p)
+    assert sp.feasible.all()
+    soc = np.concatenate([[pr.battery.soc_initial], sp.Y[I_SOC, :-1]])
+    best = dense_grid_minimum(pr, head, soc, p)
+    mine = sp.power_w
+    # never worse than the 0.1 % grid by more than 0.05 % (the grid is coarser than the search's last level)
+    np.testing.assert_array_less(mine, best + 5e-4 * np.abs(best) + 1e-6)
+    assert np.isfinite(best).all()
+    # the exact re-evaluation (SoC carried) agrees with the per-step minima: no regeneration cut-off here
+    assert abs(sp.separable_gap_j) < 1e-6 * abs(sp.energy_j)
+    moving = np.abs(sp.f_req_n) > 0
+    modes = set(np.unique(sp.mode[moving]))
+    assert MODE_BOTH in modes and (MODE_FRONT in modes or MODE_REAR in modes)
+
+
+def test_decoupling_and_split_never_worse_than_equal_split(head):
+    wcs = resolve_cycles(dual_problem(), [head])
+    req = Requirements()
+    eq = ts._per_cycle_kwh(dual_problem(), wcs, split_map=SplitMap.equal())[0]["kwh_per_km"]
+    spin = ts.optimise_split(dual_problem(decouple_idle_motor=False), wcs, req).kwh_per_km
+    dec = ts.optimise_split(dual_problem(decouple_idle_motor=True), wcs, req).kwh_per_km
+    assert spin <= eq * (1 + 1e-12)
+    assert dec <= spin * (1 + 1e-12)
+    # identical motors and ratios, both spinning: the symmetric split is optimal (convex copper loss)
+    assert spin == pytest.approx(eq, rel=1e-4)
+
+
+def test_solve_fixed_ratios_derives_a_feasible_split_map(head):
+    pr = dual_problem({"compare": False})
+    r = ts.solve(pr, [head])
+    assert r.status == "optimal", r.message
+    ex = r.extra
+    assert isinstance(ex["split_map"], SplitMap)
+    assert isinstance(ex["timeseries"], pd.DataFrame) and len(ex["timeseries"]) == head.n_steps
+    assert ex["params"]["front_gear_ratio"] == pytest.approx(7.21)
+    assert ex["problem"].powertrain.layout == "dual"
+    row = ex["split_map_energy"][0]
+    assert row["infeasible_steps"] == 0
+    # the map keeps most of the per-step optimum's saving
+    assert 0.0 <= row["vs_per_step_optimum_pct"] < 1.0
+    assert r.objective_kwh_per_km <= r.baseline["kwh_per_km"]
+    assert set(ex["per_cycle"][0]["mode_fraction"]) == {"both", "front", "rear"}
+    # the map round-trips through its dict form (the run folder's controllers.toml)
+    again = SplitMap.from_dict(ex["split_map"].to_dict())
+    np.testing.assert_allclose(np.asarray(again.front_share), np.asarray(ex["split_map"].front_share))
+
+
+def test_envelope_gradient_equals_finite_differences(head):
+    pr = dual_problem(front_gear_ratio=8.0, gear_ratio=6.0)
+    ev = ts.evaluator_for(pr)
+    prep = ev.model.prepare(head)
+    names = list(ev.model.param_names)
+
+    def energy(gf, gr):
+        p = ev.model.parameter_vector({"front_gear_ratio": gf, "gear_ratio": gr})
+        return ts.optimal_split(ev, prep, p, keep_candidates=False)
+
+    sp = energy(8.0, 6.0)
+    g = ts.envelope_gradient(ev.model, prep, sp)
+    h = 1e-3
+    fd_f = (energy(8.0 + h, 6.0).energy_j - energy(8.0 - h, 6.0).energy_j) / (2 * h)
+    fd_r = (energy(8.0, 6.0 + h).energy_j - energy(8.0, 6.0 - h).energy_j) / (2 * h)
+    assert g[names.index("front_gear_ratio")] == pytest.approx(fd_f, rel=2e-2)
+    assert g[names.index("gear_ratio")] == pytest.approx(fd_r, rel=2e-2)
+
+
+def test_optimised_ratios_beat_every_scan_point_and_meet_requirements(head):
+    pr = dual_problem({"optimise_ratios": True, "ratio_scan_points": 3, "compare": False})
+    r = ts.solve(pr, [head])
+    assert r.status == "optimal", r.message
+    scanned = [s["kwh_per_km"] for s in r.extra["ratio_scan"] if s["kwh_per_km"] is not None]
+    assert scanned and r.objective_kwh_per_km <= min(scanned) + 1e-12
+    assert all(v >= -1e-6 for v in r.constraint_activity["requirements"].values())
+    lo, hi = ts.ratio_limits(pr, Requirements(), [pr.front_motor])[0]
+    for k in ("front_gear_ratio", "rear_gear_ratio"):
+        assert lo - 1e-9 <= r.design[k] <= hi + 1e-9
+    assert r.solver_stats["nlp"]["success"]
+
+
+def test_write_plots(tmp_path, head):
+    pr = dual_problem({"compare": False})
+    r = ts.solve(pr, [head])
+    paths = ts.write_plots(r, tmp_path)
+    names = {p.name for p in paths}
+    assert {"operating_points_front.png", "operating_points_rear.png", "split_map.png"} <= names
+    assert all(p.stat().st_size > 1000 for p in paths)
+
+
+# --- bad input -------------------------------------------------------------------------------------
+
+def test_single_layout_is_rejected(head):
+    pr = problem_from_dict({"study": {"kind": "torque-split"}}, "<test>")
+    with pytest.raises(ConfigError, match="layout = 'dual'"):
+        ts.solve(pr, [head])
+
+
+def test_unknown_key_and_bad_bounds(head):
+    with pytest.raises(ConfigError, match="did you mean"):
+        ts.solve(dual_problem({"optimise_ratio": True}), [head])
+    with pytest.raises(ConfigError, match="ratio_min 9 > ratio_max 3"):
+        ts.solve(dual_problem({"ratio_min": 9.0, "ratio_max": 3.0}), [head])
+    with pytest.raises(ConfigError, match="share_grid_points"):
+        ts.solve(dual_problem({"share_grid_points": 3}), [head])
+
+
+def test_empty_cycle_set():
+    with pytest.raises(ConfigError, match="empty cycle set"):
+        ts.solve(dual_problem(), [])
+
+
+def test_unmeetable_requirement_is_infeasible_with_its_name(head):
+    r = ts.solve(dual_problem({"optimise_ratios": True, "ratio_scan_points": 3, "gradeability_pct": 60.0}), [head])
+    assert r.status == "infeasible"
+    assert r.binding == "gradeability_force_n"
+    assert r.objective_kwh_per_km is None
+    # fixed ratios: the problem's own ratios cannot reach 120 km/h
+    r = ts.solve(dual_problem({"top_speed_kmh": 120.0}), [head])
+    assert r.status == "infeasible" and r.binding == "top_speed_overspeed_rad_s"
+    assert r.objective_kwh_per_km is None
+
+
+def test_unmeetable_steps_fail_or_exclude(head):
+    # a 50 kW motor pair cannot follow the cycle at any ratio
+    weak = {"motors": {"elfa-160": {"base": "elfa-160", "peak_power_w": 25000.0}}}
+    low_top = {"top_speed_kmh": 40.0}  # so that the weak pair still meets the requirements
+    data = {"problem": {"cycle": "carculator_truck40t_urban_delivery"},
+            "powertrain": {"layout": "dual", "motor": "elfa-160", "inverter": "skim304gd12t4d"}, **weak}
+    pr = problem_from_dict({**data, "study": {"kind": "torque-split", "unmeetable_steps": "fail", **low_top}}, "<test>")
+    r = ts.solve(pr, [head])
+    assert r.status == "infeasible" and r.binding == "unmeetable cycle steps"
+    pr = problem_from_dict({**data, "study": {"kind": "torque-split", "compare": False, **low_top}},
+                           "<test>")
+    r = ts.solve(pr, [head])
+    assert r.status == "optimal", r.message
+    assert r.extra["unmeetable_steps"] and all("envelope" in u["reason"] for u in r.extra["unmeetable_steps"])
