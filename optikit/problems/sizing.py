@@ -13,13 +13,21 @@ requirements allow it.
 Formulation by layout (``powertrain.layout``):
 
 * **single**: design ``(s, g)``.  Objective ``J(s, g) = Σ_c w_c E_c / d_c``
-  from the backward model, every step within the (scaled) envelope and speed
-  limit, the requirements (:func:`~optikit.problems.common.
+  from the backward model (SoC carried), every step within the (scaled)
+  envelope and speed limit, the requirements (:func:`~optikit.problems.common.
   requirement_margins` with the scaled motor), ``s ∈ [scale_min, scale_max]``,
-  ``g ∈ [ratio_min, ratio_max]``.  Solved by IPOPT on the whole cycle set
-  (CasADi ``mapaccum``, SoC carried, exact first and second derivatives of a
-  smoothed copy of the model, ``smooth_eps``) from the best point of the
-  trade-off curve; re-evaluated with the exact model.
+  ``g ∈ [ratio_min, ratio_max]``.  Solved in three stages: (1) the trade-off
+  curve, an exact scan of ``g`` at each grid ``s`` (:class:`ExactGrid`: the
+  model's cycle totals for hundreds of designs in one mapped CasADi call);
+  (2) from its best point, IPOPT over ``(s, g)`` on a smoothed copy of the
+  model (``smooth_eps``; exact first and second derivatives through the
+  cycle), nudged in ``s`` until the exact model is feasible; (3) an exact
+  compass search (8 directions, steps halved to 1e-3) from the better of the
+  two, which certifies that no neighbouring design at that resolution is
+  better.  Under *serial* blending stage 2 is skipped: the serial rule turns
+  all-regenerative once the motor can take the whole braking demand, so
+  ``J`` jumps at every such switch (about 0.5 % per event on a 600 s head)
+  and a gradient method has nothing to follow; the exact stages stand alone.
 * **two-speed**: design ``(s, g1, g2, gears, shift map)``.  The two-speed
   study (:mod:`optikit.problems.two_speed`: exact DP over the gears, compass
   search and IPOPT on the ratios) is the inner problem at each ``s``; the
@@ -300,21 +308,20 @@ class _SingleNLP:
 
 
 def compass(grid: ExactGrid, x0, j0: float, h0, bounds, h_min=(1e-3, 1e-3), max_polls: int = 200):
-    """Exact compass search on J(s, g) from ``x0``: poll ±h on each axis, move to the best, halve when none is better.
+    """Exact compass search on J(s, g) from ``x0``: poll the 8 neighbours at ±h, move to the best, halve when none is better.
 
     Stops when both steps are below ``h_min``: no neighbour at that resolution is better.
     """
     x, j = np.asarray(x0, float), float(j0)
     h = np.asarray(h0, float)
     polls = 0
+    dirs = [(a, b) for a in (-1.0, 0.0, 1.0) for b in (-1.0, 0.0, 1.0) if (a, b) != (0.0, 0.0)]
     while polls < max_polls and np.any(h >= np.asarray(h_min)):
         cand = []
-        for i in range(2):
-            for sgn in (-1.0, 1.0):
-                y = x.copy()
-                y[i] = min(max(y[i] + sgn * h[i], bounds[i][0]), bounds[i][1])
-                if not np.allclose(y, x):
-                    cand.append(y)
+        for d in dirs:  # the axes and the diagonals (the optimum often lies on a diagonal ridge: s down, g up)
+            y = np.array([min(max(x[i] + d[i] * h[i], bounds[i][0]), bounds[i][1]) for i in range(2)])
+            if not np.allclose(y, x):
+                cand.append(y)
         polls += 1
         J, _ = grid([tuple(c) for c in cand])
         k = int(np.argmin(J)) if len(J) else -1
@@ -331,10 +338,8 @@ def solve_single_joint(problem: Problem, wcs, req: Requirements, o: dict, curve:
     feas = [r for r in curve if r["status"] == "optimal"]
     best = min(feas, key=lambda r: r["kwh_per_km"])
     ds = float(scales[1] - scales[0]) if len(scales) > 1 else 0.1
-    s_b = (max(o["scale_min"], best["torque_scale"] - ds), min(o["scale_max"], best["torque_scale"] + ds))
     lo, hi = tsplit.ratio_limits(problem, req, [problem.rear_motor.scaled(o["scale_max"])])[0]
-    g_b = (max(req.ratio_min, best["gear_ratio"] - o["ratio_scan_step"]),
-           min(hi, best["gear_ratio"] + o["ratio_scan_step"]))
+    s_b, g_b = (o["scale_min"], o["scale_max"]), (req.ratio_min, hi)
     x0, j0 = (best["torque_scale"], best["gear_ratio"]), best["kwh_per_km"]
     t0 = time.perf_counter()
     if problem.powertrain.blending == "serial":
@@ -344,10 +349,15 @@ def solve_single_joint(problem: Problem, wcs, req: Requirements, o: dict, curve:
     else:
         nlp = _SingleNLP(problem, wcs, req, exempt, o["smooth_eps"])
         r = nlp.solve(x0, s_b, g_b)
-        (j_n,), _ = grid([tuple(r["x"])])
-        r["exact_kwh_per_km"] = float(j_n) if np.isfinite(j_n) else None
-        if np.isfinite(j_n) and j_n < j0:
-            x0, j0 = tuple(r["x"]), float(j_n)
+        # the smoothed constraints may leave the exact model a hair beyond an envelope: nudge s up until feasible
+        s_n, g_n = r["x"]
+        tries = [(min(s_n * (1.0 + k * 1e-3), o["scale_max"]), g_n) for k in range(0, 21)]
+        J_t, ok_t = grid(tries)
+        k = int(np.argmax(ok_t)) if ok_t.any() else None
+        r["exact_kwh_per_km"] = float(J_t[k]) if k is not None else None
+        r["nudged_scale"] = float(tries[k][0]) if k else None
+        if k is not None and J_t[k] < j0:
+            x0, j0 = tuple(tries[k]), float(J_t[k])
     t_nlp = time.perf_counter() - t0
     x, j, cs = compass(grid, x0, j0, (ds / 2.0, o["ratio_scan_step"] / 2.0),
                        [(o["scale_min"], o["scale_max"]), (req.ratio_min, hi)])

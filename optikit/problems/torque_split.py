@@ -1145,7 +1145,7 @@ def reference_traces(problem: Problem, wcs) -> tuple[list, list[str]]:
             except Exception:  # noqa: BLE001 - a user trace without its source: keep the optimisation trace
                 ref = None
             if ref is not None:
-                if c.duration_s < ref.duration_s - 1e-9:
+                if "[:" in c.name:  # a head of the mission (tests): the same length of the reference trace
                     ref = ref.head(c.duration_s)
                 out.append(WeightedCycle(ref, wc.weight))
                 notes.append(f"{wc.name}: distance-based, re-converted with the single elfa-200's envelope "
@@ -1156,12 +1156,11 @@ def reference_traces(problem: Problem, wcs) -> tuple[list, list[str]]:
 
 
 def comparison_table(problem: Problem, wcs, req: Requirements, sol: SplitSolution, o: dict,
-                     smap: SplitMap | None) -> tuple[list[dict], list[str]]:
+                     smap: SplitMap | None, ref_wcs) -> list[dict]:
     """kWh/km per cycle of each variant (the report's table), with the change against the single elfa-200.
 
-    All on :func:`reference_traces`.  Returns (rows, notes).
+    All on ``ref_wcs`` (:func:`reference_traces`).
     """
-    ref_wcs, notes = reference_traces(problem, wcs)
     w = np.array([wc.weight for wc in ref_wcs])
     rows = []
 
@@ -1196,7 +1195,7 @@ def comparison_table(problem: Problem, wcs, req: Requirements, sol: SplitSolutio
         for pc, rc in zip(r["per_cycle"], ref["per_cycle"]):
             pc["vs_single_pct"] = 100.0 * (pc["kwh_per_km"] / rc["kwh_per_km"] - 1.0)
         r["vs_single_pct"] = 100.0 * (r["weighted_kwh_per_km"] / ref["weighted_kwh_per_km"] - 1.0)
-    return rows, notes
+    return rows
 
 
 def _activity(sol: SplitSolution, lim, optimised: bool) -> dict:
@@ -1281,7 +1280,8 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
                 "kwh_per_km": float(np.sum(np.array(weights) * [r["kwh_per_km"] for r in base_rows])),
                 "per_cycle": base_rows}
     t2 = time.perf_counter()
-    comparison, cmp_notes = comparison_table(problem, wcs, req, sol, o, smap) if o["compare"] else ([], [])
+    ref_wcs, cmp_notes = reference_traces(problem, wcs)
+    comparison = comparison_table(problem, wcs, req, sol, o, smap, ref_wcs) if o["compare"] else []
     t_cmp = time.perf_counter() - t2
     per_cycle = []
     for s, wc in zip(sol.splits, wcs):
@@ -1300,7 +1300,7 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
                "timeseries": timeseries_of(sol.problem, sol.splits), "split_map_energy": map_rows,
                "comparison": comparison, "comparison_notes": cmp_notes, "per_cycle": per_cycle, "ratio_scan": sol.scan,
                "unmeetable_steps": sol.unmeetable, "saving_vs_equal_split_pct": 100.0 * (1.0 - sol.kwh_per_km / j_base),
-               "thesis_claim_dual_vs_single_pct": -9.11, "_cycles": wcs})
+               "thesis_claim_dual_vs_single_pct": -9.11, "_cycles": wcs, "_reference_cycles": ref_wcs})
 
 
 # ----------------------------------------------------------------------------
@@ -1308,37 +1308,52 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
 # ----------------------------------------------------------------------------
 
 def validation_runs(result: OptimisationResult) -> list[dict]:
-    """Designs to replay forward: the optimum with its derived split map, the thesis's equal split, the single truck."""
+    """Designs to replay forward.
+
+    The optimum with its derived split map on every optimisation cycle (the
+    validation proper); and, as comparisons (not part of the pass/fail), the
+    optimum, the thesis's equal split and the single elfa-200 on the
+    comparison traces (:func:`reference_traces`: distance-based missions
+    converted with the single truck's envelope, so that all three can follow
+    the same trace).
+    """
     ex = result.extra
     pr = ex["problem"]
     runs = []
     for wc in ex.get("_cycles", []):
         runs.append({"label": "optimum (derived split map)", "role": "optimisation", "optimum": True, "problem": pr,
                      "cycle": wc.cycle, "params": ex.get("params"), "split_map": ex.get("split_map")})
-        base = with_powertrain(pr, front_gear_ratio=result.baseline["design"]["front_gear_ratio"],
-                               gear_ratio=result.baseline["design"]["rear_gear_ratio"], torque_scale=1.0)
-        runs.append({"label": "dual, equal split (thesis)", "role": "optimisation", "optimum": False, "problem": base,
-                     "cycle": wc.cycle, "params": None, "split_map": SplitMap.equal()})
-        runs.append({"label": "single elfa-200 at 7.21", "role": "optimisation", "optimum": False,
+    base = with_powertrain(pr, front_gear_ratio=result.baseline["design"]["front_gear_ratio"],
+                           gear_ratio=result.baseline["design"]["rear_gear_ratio"], torque_scale=1.0)
+    params_base = {"torque_scale": 1.0, "front_torque_scale": 1.0}
+    for wc in ex.get("_reference_cycles", ex.get("_cycles", [])):
+        runs.append({"label": "comparison: optimum (derived split map)", "role": "comparison", "optimum": False,
+                     "problem": pr, "cycle": wc.cycle, "params": ex.get("params"), "split_map": ex.get("split_map")})
+        runs.append({"label": "comparison: dual, equal split (thesis)", "role": "comparison", "optimum": False,
+                     "problem": base, "cycle": wc.cycle, "params": params_base, "split_map": SplitMap.equal()})
+        runs.append({"label": "comparison: single elfa-200 at 7.21", "role": "comparison", "optimum": False,
                      "problem": single_reference(pr), "cycle": wc.cycle, "params": None, "split_map": None})
     return runs
 
 
 def summarise_validation(result: OptimisationResult, outcomes: list[dict]) -> dict:
-    """Forward energy of the optimum against the equal split and the single truck, per cycle. [%]"""
-    by = {}
+    """Forward energy of the optimum against the equal split and the single truck on the comparison traces. [%]"""
+    by: dict = {}
     for o in outcomes:
-        by.setdefault(o["cycle"].name, {})[o["label"]] = o["validation"]["forward"]["kwh_per_km"]
+        if o.get("role") == "comparison":
+            by.setdefault(o["cycle"].name, {})[o["label"].removeprefix("comparison: ")] = \
+                o["validation"]["forward"]["kwh_per_km"]
+
+    def pct(a, b):
+        return 100.0 * (a / b - 1.0) if a is not None and b else None
+
     rows = []
     for cyc, d in by.items():
         opt, eq, single = (d.get(k) for k in ("optimum (derived split map)", "dual, equal split (thesis)",
                                               "single elfa-200 at 7.21"))
-
-        def pct(a, b):
-            return 100.0 * (a / b - 1.0) if a is not None and b else None
-
         rows.append({"cycle": cyc, "forward_kwh_per_km": d, "optimum_vs_equal_split_pct": pct(opt, eq),
-                     "optimum_vs_single_pct": pct(opt, single), "equal_split_vs_single_pct": pct(eq, single)})
+                     "optimum_vs_single_pct": pct(opt, single), "equal_split_vs_single_pct": pct(eq, single),
+                     "thesis_dual_vs_single_pct": -9.11})
     return {"forward_comparison": rows}
 
 

@@ -199,3 +199,21 @@ def test_unmeetable_steps_fail_or_exclude(head):
     r = ts.solve(pr, [head])
     assert r.status == "optimal", r.message
     assert r.extra["unmeetable_steps"] and all("envelope" in u["reason"] for u in r.extra["unmeetable_steps"])
+
+
+def test_orchestrator_run_folder_and_forward_runs(tmp_path, head):
+    from optikit.study import optimise
+
+    pr = dual_problem({"compare": False})
+    r = optimise(pr, [head], validate=False, write=True, results_root=tmp_path)
+    assert r.status == "optimal"
+    files = {p.name for p in tmp_path.glob("torque-split/*/*")}
+    assert {"result.json", "controllers.toml", "split_map.png", "operating_points_front.png",
+            "timeseries.parquet"} <= files
+    runs = ts.validation_runs(r)
+    optimum = [x for x in runs if x["optimum"]]
+    assert len(optimum) == 1 and optimum[0]["split_map"] is r.extra["split_map"]
+    assert optimum[0]["role"] == "optimisation"
+    assert {x["label"] for x in runs if x["role"] == "comparison"} == {
+        "comparison: optimum (derived split map)", "comparison: dual, equal split (thesis)",
+        "comparison: single elfa-200 at 7.21"}
