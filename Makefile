@@ -20,7 +20,7 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP_RUN)
 
 run: $(STAMP_RUN)
-	MPLBACKEND=Agg $(BIN)/optikit simulate problems/baseline.toml
+	MPLBACKEND=Agg $(BIN)/optikit study problems/baseline.toml
 
 test: $(STAMP_TEST)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q

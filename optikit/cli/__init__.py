@@ -25,6 +25,7 @@ COMMANDS = (
     "optimise",
     "sensitivity",
     "sweep",
+    "study",
 )
 
 

@@ -308,7 +308,9 @@ class _SingleNLP:
 
 
 def compass(grid: ExactGrid, x0, j0: float, h0, bounds, h_min=(1e-3, 1e-3), max_polls: int = 200):
-    """Exact compass search on J(s, g) from ``x0``: poll the 8 neighbours at ±h, move to the best, halve when none is better.
+    """Exact compass search on J(s, g) from ``x0``.
+
+    Polls the 8 neighbours at ±h (axes and diagonals), moves to the best, halves h when none is better.
 
     Stops when both steps are below ``h_min``: no neighbour at that resolution is better.
     """
@@ -425,7 +427,8 @@ def _dual_joint(problem, wcs, req, o, curve, inner):
         gf, gr = (x[1], x[2]) if opt_r else (pt.front_gear_ratio, pt.gear_ratio)
         p = tsplit.param_expr(model, {}, {"torque_scale": s, "front_torque_scale": s, "front_gear_ratio": gf,
                                           "gear_ratio": gr})
-        marg = requirement_margins(problem, req, [(problem.front_motor.scaled(s), gf), (problem.rear_motor.scaled(s), gr)])
+        marg = requirement_margins(problem, req, [(problem.front_motor.scaled(s), gf),
+                                                  (problem.rear_motor.scaled(s), gr)])
         return ca.vertcat(marg["top_speed_overspeed_rad_s"] / 100.0, marg["top_speed_force_n"] / 1e4,
                           marg["gradeability_force_n"] / 1e4, tsplit.cycle_constraints(model, preps, exempt, p))
 
@@ -609,7 +612,8 @@ def _solve_dual(problem, wcs, req, o, scales, t0) -> OptimisationResult:
                   "baseline_kwh_per_km": b["kwh_per_km"]} for sp, wc, b in zip(sol.splits, wcs, baseline["per_cycle"])]
     return OptimisationResult(
         STUDY, "optimal", design={"torque_scale": s, "front_gear_ratio": sol.params["front_gear_ratio"],
-                                  "rear_gear_ratio": sol.params["gear_ratio"], "motor_mass_kg": _motor_mass_kg(problem, s),
+                                  "rear_gear_ratio": sol.params["gear_ratio"],
+                                  "motor_mass_kg": _motor_mass_kg(problem, s),
                                   "layout": "dual", "decouple_idle_motor": problem.powertrain.decouple_idle_motor},
         objective_kwh_per_km=j, baseline=baseline, constraint_activity=activity, solver_stats=stats,
         timings_s={"tradeoff": t_curve, "total": time.perf_counter() - t0},

@@ -1188,7 +1188,8 @@ def comparison_table(problem: Problem, wcs, req: Requirements, sol: SplitSolutio
         add(f"dual, derived split map (backward), ratios {gf:.3f}/{gr:.3f}, {dec}",
             [{k: v for k, v in evaluate_split_map(sol.problem, model.prepare(wc.cycle), smap, p).items()
               if k in ("kwh_per_km", "infeasible_steps")} | {"cycle": wc.name} for wc in ref_wcs])
-    add("single elfa-200 at 7.21, serial blending (thesis baseline)", _per_cycle_kwh(single_reference(problem), ref_wcs),
+    add("single elfa-200 at 7.21, serial blending (thesis baseline)",
+        _per_cycle_kwh(single_reference(problem), ref_wcs),
         "infeasible steps are beyond its envelope (the energy of what it delivers)")
     ref = rows[-1]
     for r in rows:
@@ -1271,7 +1272,8 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
     map_rows = []
     for s, prep in zip(sol.splits, sol.preps):
         r = evaluate_split_map(sol.problem, prep, smap, p)
-        map_rows.append({"cycle": s.cycle.name, "kwh_per_km": r["kwh_per_km"], "infeasible_steps": r["infeasible_steps"],
+        map_rows.append({"cycle": s.cycle.name, "kwh_per_km": r["kwh_per_km"],
+                         "infeasible_steps": r["infeasible_steps"],
                          "vs_per_step_optimum_pct": 100.0 * (r["energy_j"] / s.energy_j - 1.0)})
     t_map = time.perf_counter() - t1
     base_rows = _per_cycle_kwh(problem, wcs, split_map=SplitMap.equal())

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["efficiency_map_with_points", "operating_points", "objective_scan", "shift_map_figure"]
+__all__ = ["efficiency_map_with_points", "operating_points", "objective_scan", "shift_map_figure", "headline_figure"]
 
 #: Contour levels of the efficiency maps. [-]
 LEVELS = [0.5, 0.7, 0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.95, 0.96, 0.97, 0.98]
@@ -150,3 +150,29 @@ def shift_map_figure(shift_map, speed_mps, accel_mps2, gears, path, title: str =
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def headline_figure(rows, path, title: str = ""):
+    """Energy per km of each design of the headline study, backward and forward, as grouped bars (PNG)."""
+    plt = _plt()
+    labels = [r["design"] for r in rows]
+    b = [r["backward_kwh_per_km"] if r["backward_kwh_per_km"] is not None else np.nan for r in rows]
+    f = [r["forward_kwh_per_km"] if r["forward_kwh_per_km"] is not None else np.nan for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(9.5, 4.8))
+    ax.bar(x - 0.2, b, 0.4, label="backward model")
+    ax.bar(x + 0.2, f, 0.4, label="forward simulation")
+    for xi, (bi, fi) in enumerate(zip(b, f)):
+        if np.isfinite(fi):
+            ax.annotate(f"{fi:.3f}", (xi + 0.2, fi), ha="center", va="bottom", fontsize=8)
+    finite = [v for v in b + f if np.isfinite(v)]
+    if finite:
+        ax.set_ylim(0.9 * min(finite), 1.04 * max(finite))
+    ax.set_xticks(x, labels, rotation=20, ha="right")
+    ax.set_ylabel("battery energy per km [kWh/km]")
+    ax.set_title(title or "headline study")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

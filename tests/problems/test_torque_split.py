@@ -43,7 +43,8 @@ def dense_grid_minimum(problem, cycle, soc_start, p, step=0.001):
     soc, d, u, f_on, r_on = ca.SX.sym("soc"), ca.SX.sym("d", 5), ca.SX.sym("u"), ca.SX.sym("f"), ca.SX.sym("r")
     pp = ca.SX.sym("p", len(model.param_names))
     _, y = model.step_function(soc, d, ca.vertcat(0, u, u, f_on, r_on), pp)
-    bad = ca.logic_or(y[output_index("traction_torque_margin_nm")] < -1e-6, y[output_index("overspeed_margin_rad_s")] < 0)
+    bad = ca.logic_or(y[output_index("traction_torque_margin_nm")] < -1e-6,
+                      y[output_index("overspeed_margin_rad_s")] < 0)
     h = ca.Function("h", [soc, d, u, f_on, r_on, pp], [ca.if_else(bad, ca.inf, y[I_P])])
     shares = np.arange(0.0, 1.0 + step / 2, step)
     cands = [(s, 1.0, 1.0) for s in shares] + [(1.0, 1.0, 0.0), (0.0, 0.0, 1.0)]
