@@ -20,8 +20,7 @@ def short_cycle(tmp_path_factory):
     cyc = load_problem_cycle(prob).head(900)
     path = tmp_path_factory.mktemp("cyc") / "ud900.csv"
     rows = ["time_s,speed_mps,grade"] + [f"{float(t)!r},{float(v)!r},{float(g)!r}"
-                                         for t, v, g in zip(cyc.time_s, cyc.speed_mps,
-                                                                                cyc.grade)]
+                                         for t, v, g in zip(cyc.time_s, cyc.speed_mps, cyc.grade)]
     path.write_text("\n".join(rows) + "\n")
     return str(path)
 
