@@ -130,3 +130,60 @@ def test_problem_file_fuzz_text(tmp_path, text):
         pass
     except (tomllib.TOMLDecodeError,) as exc:  # must have been wrapped
         pytest.fail(f"raw TOML error escaped: {exc}")
+
+
+# --------------------------------------------------------------------------- every other reader
+
+def _readers():
+    from optikit.controllers import load_controllers
+    from optikit.data.catalog import load_cycle
+    from optikit.data.vecto import read_vecto_csv
+    from optikit.fitting.maps import read_efficiency_map as read_map
+    from optikit.sweep.spec import load_sweep
+
+    return {"vecto": read_vecto_csv, "cycle-any": load_cycle, "map": read_map, "sweep": load_sweep,
+            "controllers": load_controllers}
+
+
+@pytest.mark.parametrize("reader", ["vecto", "cycle-any", "map", "sweep", "controllers"])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=300))
+def test_readers_fuzz_bytes(tmp_path, reader, data):
+    p = tmp_path / ("f.toml" if reader in ("sweep", "controllers") else "f.csv")
+    p.write_bytes(data)
+    try:
+        _readers()[reader](str(p))
+    except InputError:
+        pass
+
+
+_vecto_cols = st.sampled_from(["distance_m", "target_speed_kmh", "grade_pct", "stop_s", "pto_cycle_flag", "v"])
+_map_cols = st.sampled_from(["speed_rpm", "torque_nm", "efficiency", "speed_norm", "torque_norm", "pel_norm", "eta"])
+
+
+@pytest.mark.parametrize("reader,cols", [("vecto", _vecto_cols), ("map", _map_cols)])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_csv_readers_fuzz_structured(tmp_path, reader, cols, data):
+    header = data.draw(st.lists(cols, min_size=1, max_size=5))
+    rows = data.draw(st.lists(st.lists(_cells, min_size=0, max_size=6), max_size=8))
+    p = tmp_path / "f.csv"
+    p.write_text("\n".join([",".join(header)] + [",".join(r) for r in rows]) + "\n")
+    try:
+        _readers()[reader](str(p))
+    except InputError:
+        pass
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(doc=st.dictionaries(st.sampled_from(["sweep", "parameters", "options", "x"]),
+                           st.one_of(st.dictionaries(st.sampled_from(["name", "base", "action", "cycles", "values",
+                                                                      "grid", "lhs", "samples", "truck.mass_kg"]),
+                                                     _toml_scalars, max_size=4), _toml_scalars), max_size=3))
+def test_sweep_loader_fuzz(tmp_path, doc):
+    from optikit.sweep.spec import sweep_from_dict
+
+    try:
+        sweep_from_dict(doc, "fuzz.toml", base_dir=tmp_path)
+    except OptikitError as exc:
+        assert isinstance(exc, ValueError) and "\n" not in str(exc)

@@ -147,6 +147,8 @@ def read_csv_table(path: str | Path, allowed: tuple[str, ...]) -> tuple[list[str
     if not text.strip():
         raise CycleError("file is empty", label)
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise CycleError("file holds only comments, no header", label)
     header_line = lines[0]
     if "," not in header_line and (";" in header_line or "\t" in header_line):
         raise CycleError("wrong delimiter: columns must be separated by ',' (found ';' or tab)", label)

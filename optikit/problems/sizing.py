@@ -33,7 +33,9 @@ Formulation by layout (``powertrain.layout``):
   search and IPOPT on the ratios) is the inner problem at each ``s``; the
   outer problem in ``s`` is a bounded 1-D search (Brent's method,
   ``scipy.optimize.minimize_scalar``) between the neighbours of the best
-  grid point of the trade-off curve.
+  grid point of the trade-off curve (its lower end moved to the feasibility
+  boundary by bisection when needed).  A scale at which the two-speed study
+  would exclude more cycle steps than at ``scale_max`` is infeasible.
 * **dual**: design ``s`` (common to both motors) and, with
   ``optimise_ratios``, the front and rear ratios.  The inner problem is the
   exact per-step torque split (:mod:`optikit.problems.torque_split`); the
@@ -73,7 +75,6 @@ key                        default   meaning
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from pathlib import Path
 
@@ -404,10 +405,11 @@ def _dual_joint(problem, wcs, req, o, curve, inner):
     x0 = [best["torque_scale"]]
     lbx, ubx = [o["scale_min"]], [o["scale_max"]]
     if opt_r:
+        lim = tsplit.ratio_limits(problem, req, [problem.front_motor, problem.rear_motor])
         var_params += [("front_gear_ratio",), ("gear_ratio",)]
-        x0 += [pt.front_gear_ratio, pt.gear_ratio]
-        lbx += [req.ratio_min, req.ratio_min]
-        ubx += [req.ratio_max, req.ratio_max]
+        x0 += [min(max(pt.front_gear_ratio, lim[0][0]), lim[0][1]), min(max(pt.gear_ratio, lim[1][0]), lim[1][1])]
+        lbx += [lim[0][0], lim[1][0]]
+        ubx += [hi - 1e-7 * abs(hi) for _, hi in lim]  # a hair inside the top-speed bound (see torque_split)
 
     def unpack(x):
         s = float(x[0])
@@ -436,6 +438,16 @@ def _dual_joint(problem, wcs, req, o, curve, inner):
         x, st, hist = tsplit.outer_nlp(model, preps, weights, var_params, x0, lbx, ubx, run_inner, constraints)
     except RuntimeError as exc:
         x, st, hist = np.asarray(x0), {"return_status": f"error: {str(exc).splitlines()[0]}", "success": False}, []
+    # the best feasible point IPOPT evaluated (its last iterate may sit a rounding error outside)
+    def req_ok(h):
+        s_, gf_, gr_ = unpack(h["x"])
+        m = requirement_margins(problem, req, [(problem.front_motor.scaled(s_), gf_),
+                                               (problem.rear_motor.scaled(s_), gr_)])
+        return binding_requirement({k: float(v) for k, v in m.items()}) is None
+
+    ok = [h for h in hist if h["feasible"] and req_ok(h)]
+    if ok:
+        x = min(ok, key=lambda h: h["kwh_per_km"])["x"]
     s, gf, gr = unpack(x)
     return s, gf, gr, st, hist, best
 
@@ -623,11 +635,30 @@ def _solve_dual(problem, wcs, req, o, scales, t0) -> OptimisationResult:
                "_cycles": wcs})
 
 
+def _steps_of(result: OptimisationResult) -> set:
+    return {(u["cycle"], u["step"]) for u in (result.extra.get("unmeetable_steps") or [])}
+
+
 def _solve_two_speed(problem, wcs, req, o, scales, t0) -> OptimisationResult:
+    """Outer search in s over the two-speed study.
+
+    The two-speed study excludes the steps no ratio can follow *at its own
+    motor*; for sizing, only the steps no design in the whole box can follow
+    (those excluded at ``scale_max``) may be excluded: a scale at which the
+    study excludes more is infeasible ('cycle traction envelope').  The feasible
+    scales form an interval ``[s_feas, scale_max]`` (the envelope grows with
+    s); its lower end is found by bisection when it lies inside the bracket.
+    """
     from scipy.optimize import minimize_scalar
 
     inner = _two_speed_inner(problem, wcs, o)
     cache: dict = {}
+    ref = inner(o["scale_max"])
+    cache[round(float(o["scale_max"]), 10)] = ref
+    if ref.binding == "unmeetable cycle steps":
+        return OptimisationResult(STUDY, "infeasible", binding=ref.binding, message=ref.message,
+                                  extra={"unmeetable_steps": ref.extra.get("unmeetable_steps", [])})
+    allowed = _steps_of(ref)
 
     def run(s):
         key = round(float(s), 10)
@@ -635,35 +666,49 @@ def _solve_two_speed(problem, wcs, req, o, scales, t0) -> OptimisationResult:
             cache[key] = inner(key)
         return cache[key]
 
+    def feasible(r) -> bool:
+        return r.success and _steps_of(r) <= allowed
+
+    def row(s, r) -> dict:
+        extra = sorted(_steps_of(r) - allowed)
+        ok = feasible(r)
+        bind = r.binding if not r.success else (None if ok else "cycle traction envelope")
+        return {"torque_scale": float(s), "gear_ratio": r.design.get("gear_ratio"),
+                "gear_ratio_2": r.design.get("gear_ratio_2"), "kwh_per_km": r.objective_kwh_per_km if ok else None,
+                "status": "optimal" if ok else ("infeasible" if r.status in ("optimal", "infeasible") else r.status),
+                "binding": bind, "steps_beyond_envelope": len(extra), "motor_mass_kg": _motor_mass_kg(problem, s)}
+
     t1 = time.perf_counter()
-    curve = []
-    for s in scales:
-        r = run(s)
-        curve.append({"torque_scale": float(s), "gear_ratio": r.design.get("gear_ratio"),
-                      "gear_ratio_2": r.design.get("gear_ratio_2"), "kwh_per_km": r.objective_kwh_per_km,
-                      "status": r.status, "binding": r.binding, "motor_mass_kg": _motor_mass_kg(problem, s)})
-        if r.binding == "unmeetable cycle steps":
-            return OptimisationResult(STUDY, "infeasible", binding=r.binding, message=r.message,
-                                      extra={"tradeoff": curve})
+    curve = [row(s, run(s)) for s in scales]
     t_curve = time.perf_counter() - t1
-    stats = {"curve_points": len(curve), "inner": "optikit.problems.two_speed.solve"}
-    feas = [i for i, r in enumerate(curve) if r["status"] == "optimal"]
+    stats = {"curve_points": len(curve), "inner": "optikit.problems.two_speed.solve",
+             "steps_excluded_at_scale_max": len(allowed)}
+    feas = [i for i, c in enumerate(curve) if c["status"] == "optimal"]
     if not feas:
         return _no_feasible_point(curve, o, req, problem, t0, stats, {})
     i = min(feas, key=lambda k: curve[k]["kwh_per_km"])
-    lo = scales[max(i - 1, 0)]
-    hi = scales[min(i + 1, len(scales) - 1)]
+    lo = float(scales[max(i - 1, 0)])
+    hi = float(scales[min(i + 1, len(scales) - 1)])
+    if not feasible(run(lo)):  # the bracket's lower end is infeasible: bisect for the feasibility boundary
+        a, b = lo, float(scales[i])
+        for _ in range(8):
+            m = 0.5 * (a + b)
+            a, b = (a, m) if feasible(run(m)) else (m, b)
+        lo = b
+        stats["feasibility_boundary_scale"] = b
 
-    def f(s):
-        r = run(s)
-        return r.objective_kwh_per_km if r.success else math.inf
+    def f(x):
+        r = run(x)
+        return r.objective_kwh_per_km if feasible(r) else curve[i]["kwh_per_km"] + 1.0  # never chosen, see below
 
+    s_best = float(scales[i])
     if hi > lo:
-        b = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
-        stats["brent"] = {"iterations": int(b.nit), "evaluations": int(b.nfev), "success": bool(b.success)}
-        s = float(b.x) if f(b.x) <= curve[i]["kwh_per_km"] else float(scales[i])
-    else:
-        s = float(scales[i])
+        res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+        stats["brent"] = {"iterations": int(res.nit), "evaluations": int(res.nfev), "success": bool(res.success)}
+        cands = [(k, r) for k, r in cache.items() if lo - 1e-12 <= k <= hi + 1e-12 and feasible(r)]
+        k_best, _ = min(cands, key=lambda kr: kr[1].objective_kwh_per_km)
+        s_best = float(k_best)
+    s = s_best
     r = run(s)
     stats["inner_solves"] = len(cache)
     ex = dict(r.extra)
