@@ -825,7 +825,7 @@ class RatioEvaluator:
         self._nlp_key = key
         return slots[: W.shape[0]]
 
-    def solve_nlp(self, weights: np.ndarray, x0, lbx, ubx, tol: float = 1e-10) -> dict:
+    def solve_nlp(self, weights: np.ndarray, x0, lbx, ubx, tol: float = 1e-10, max_iter: int = 100) -> dict:
         """IPOPT on the smoothed model: min over ratios ``x_i`` in ``[lbx_i, ubx_i]`` of
         ``Σ_i Σ_k W[i, k] E_k(x_i)``.
 
@@ -860,7 +860,7 @@ class RatioEvaluator:
         obj = _ObjectiveCallback(f"ratio_objective_{k}", k, fun)
         x = ca.MX.sym("x", k)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": tol,
-                "ipopt.max_iter": 100}
+                "ipopt.max_iter": int(max_iter)}
         solver = ca.nlpsol("ratio_nlp", "ipopt", {"x": x, "f": obj(x)}, opts)
         sol = solver(x0=np.asarray(x0, float), lbx=np.asarray(lbx, float), ubx=np.asarray(ubx, float))
         st = solver.stats()

@@ -77,7 +77,7 @@ __all__ = ["solve", "optimise_ratio", "RatioSolution", "single_speed_problem", "
            "Bound"]
 
 STUDY = "gear-ratio"
-STUDY_KEYS = ("scan_step", "smooth_eps")
+STUDY_KEYS = ("scan_step", "smooth_eps", "ipopt_max_iter")
 
 
 def single_speed_problem(problem: Problem) -> Problem:
@@ -172,7 +172,7 @@ class RatioSolution:
 
 
 def optimise_ratio(evaluator: RatioEvaluator, req: Requirements, *, scan_step: float = 0.25,
-                   iv: dict | None = None, weights: np.ndarray | None = None) -> RatioSolution:
+                   iv: dict | None = None, weights: np.ndarray | None = None, max_iter: int = 100) -> RatioSolution:
     """Minimise the weighted energy per km over one ratio (see the module docstring).
 
     Parameters
@@ -187,6 +187,9 @@ def optimise_ratio(evaluator: RatioEvaluator, req: Requirements, *, scan_step: f
         Per-step intervals over the bounds, if already computed.
     weights
         Objective weight of each step (default the evaluator's ``omega``).
+    max_iter
+        IPOPT's iteration limit; reaching it gives status ``iteration-limit``
+        with the last iterate kept.
     """
     t0 = time.perf_counter()
     w = evaluator.omega[: evaluator.n] if weights is None else np.asarray(weights, float)
@@ -206,6 +209,14 @@ def optimise_ratio(evaluator: RatioEvaluator, req: Requirements, *, scan_step: f
     grid = np.linspace(lo.value, hi.value, n) if hi.value > lo.value else np.array([lo.value])
     J = evaluator.costs(grid) @ w
     i = int(np.argmin(J))
+    if np.isnan(J).any():  # a NaN is never a number to optimise on: name the first one
+        k = int(np.flatnonzero(np.isnan(J))[0])
+        bad = np.flatnonzero(np.isnan(evaluator.costs([grid[k]])[0]))
+        where = step_label(evaluator, int(bad[0])) if bad.size else "the weighted sum"
+        msg = f"non-finite battery energy (NaN) at ratio {grid[k]:.6g}: first at {where}"
+        return RatioSolution("nan", None, None, lo, hi, binding=f"battery energy at {where}", message=msg,
+                             scan={"ratio": grid.tolist(), "kwh_per_km": J.tolist()},
+                             nlp={"x": np.array([grid[k]])})
     if not math.isfinite(J[i]):
         bad = np.flatnonzero(~np.isfinite(evaluator.costs([grid[i]])[0]))
         where = step_label(evaluator, int(bad[0]))
@@ -219,7 +230,7 @@ def optimise_ratio(evaluator: RatioEvaluator, req: Requirements, *, scan_step: f
     x = float(grid[i])
     if b > a:
         for _ in range(4):  # widen the bracket if the optimum sits on an inner end of it
-            nlp = evaluator.solve_nlp(w[None, :], [min(max(x, a), b)], [a], [b])
+            nlp = evaluator.solve_nlp(w[None, :], [min(max(x, a), b)], [a], [b], max_iter=max_iter)
             x = float(np.clip(nlp["x"][0], a, b))
             at_a = abs(x - a) <= 1e-9 * max(1.0, abs(a)) and a > lo.value
             at_b = abs(x - b) <= 1e-9 * max(1.0, abs(b)) and b < hi.value
@@ -297,7 +308,8 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
     if fail_msg:
         return OptimisationResult(STUDY, "infeasible", binding="unmeetable cycle steps", message=fail_msg,
                                   extra={"unmeetable_steps": unmeetable}, timings_s={"total": time.perf_counter() - t0})
-    sol = optimise_ratio(ev, req, scan_step=scan_step, iv=iv)
+    max_iter = study_option(problem, opts, "ipopt_max_iter", 100, lo=0, hi=100000, kind=int)
+    sol = optimise_ratio(ev, req, scan_step=scan_step, iv=iv, max_iter=max_iter)
     base_params = {"gear_ratio": pr.powertrain.gear_ratio}
     j_base, res_base = evaluate_design(pr, wcs, base_params)
     baseline = {"design": base_params, "kwh_per_km": j_base,
