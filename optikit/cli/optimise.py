@@ -49,6 +49,8 @@ def run(args) -> int:
         print(f"binding    {res.binding}")
         if res.message:
             print(f"message    {res.message}")
+        if res.last_iterate:
+            print("last iterate (not an optimum): " + ", ".join(f"{k} = {_fmt(v)}" for k, v in res.last_iterate.items()))
         if res.run_dir:
             print(f"run        {res.run_dir}")
         return 1
