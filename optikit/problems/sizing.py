@@ -201,6 +201,7 @@ class ExactGrid:
         self.weights = np.array([wc.weight for wc in wcs])
         self.dist = [float(pr.data[0] @ pr.data[3]) for pr in self.preps]
         self.always_inf = [int(np.count_nonzero(r > 0)) for r in reasons]
+        self.nan_designs: list = []
         self.n_designs = 0
 
     def requirement_ok(self, s: float, g: float) -> tuple[bool, dict]:
@@ -224,6 +225,9 @@ class ExactGrid:
                           "p": ca.DM(P)})
             J += w * np.asarray(out["totals"])[_I_P] / d / J_PER_M_PER_KWH_PER_KM
             ok &= np.asarray(out["n_infeasible"]).ravel() <= n_always + 0.5
+        nan = ~np.isfinite(J)
+        self.nan_designs += [designs[i] for i in np.flatnonzero(nan)]
+        ok &= ~nan  # a NaN is never chosen; :func:`solve` reports it
         return np.where(ok, J, np.inf), ok
 
 
@@ -533,6 +537,34 @@ def _no_feasible_point(curve, o, req, problem, t0, stats, extra) -> Optimisation
                               extra={"tradeoff": curve, **extra})
 
 
+def _nan_result(problem, wcs, designs, curve, stats, t0) -> OptimisationResult:
+    """Status 'nan' naming the first design and step whose battery energy is not a number."""
+    s, g = designs[0]
+    _, res = evaluate_design(problem, wcs, {"torque_scale": s, "gear_ratio": g})
+    where = "the cycle totals"
+    for r in res:
+        bad = np.flatnonzero(~np.isfinite(r.timeseries["battery_power_w"].to_numpy()))
+        if bad.size:
+            k = int(bad[0])
+            where = f"cycle '{r.cycle_name}' step {k} (t = {r.timeseries['time_s'].iloc[k]:g} s)"
+            break
+    return OptimisationResult(STUDY, "nan", binding=f"battery energy at {where}",
+                              message=f"non-finite battery energy (NaN) at s = {s:.6g}, ratio {g:.6g} "
+                                      f"({len(designs)} design(s) affected): first at {where}",
+                              solver_stats=stats, last_iterate={"torque_scale": s, "gear_ratio": g},
+                              timings_s={"total": time.perf_counter() - t0}, extra={"tradeoff": curve})
+
+
+def _first_bad_inner(curve, rows) -> OptimisationResult | None:
+    """A curve point whose inner study returned 'nan', as the study's result."""
+    for c, r in zip(curve, rows):
+        if r.status == "nan":
+            return OptimisationResult(STUDY, "nan", binding=r.binding,
+                                      message=f"at s = {c['torque_scale']:g}: {r.message}",
+                                      last_iterate={"torque_scale": c["torque_scale"]}, extra={"tradeoff": curve})
+    return None
+
+
 def _solve_single(problem, wcs, req, o, scales, t0) -> OptimisationResult:
     model = BackwardModel(problem)
     p_r = model.parameter_vector({"torque_scale": o["scale_max"]})
@@ -552,7 +584,11 @@ def _solve_single(problem, wcs, req, o, scales, t0) -> OptimisationResult:
     stats = {"curve_points": len(curve), "exact_designs_evaluated": grid.n_designs}
     if not any(r["status"] == "optimal" for r in curve):
         return _no_feasible_point(curve, o, req, problem, t0, stats, {"unmeetable_steps": unmeet})
+    if grid.nan_designs:
+        return _nan_result(problem, wcs, grid.nan_designs, curve, stats, t0)
     s, g, j_grid, joint = solve_single_joint(problem, wcs, req, o, curve, grid, exempt, scales)
+    if grid.nan_designs:
+        return _nan_result(problem, wcs, grid.nan_designs, curve, stats, t0)
     stats.update({"joint": joint, "exact_designs_evaluated": grid.n_designs})
     j, res = evaluate_design(problem, wcs, {"torque_scale": s, "gear_ratio": g})
     stats["exact_check_kwh_per_km"] = j - j_grid  # the same model: ~0
@@ -578,14 +614,18 @@ def _solve_dual(problem, wcs, req, o, scales, t0) -> OptimisationResult:
     tsplit.check_dual(problem, STUDY)
     inner = _dual_inner(problem, wcs, req, o)
     t1 = time.perf_counter()
-    curve, first = [], None
+    curve, sols = [], []
     for s in scales:
         sol = inner(s)
         if sol.status == "infeasible" and sol.binding == "unmeetable cycle steps":
             return OptimisationResult(STUDY, "infeasible", binding=sol.binding, message=sol.message,
                                       extra={"unmeetable_steps": sol.unmeetable})
         curve.append(_dual_row(s, sol, problem))
-        first = first or sol
+        sols.append(sol)
+    first = sols[0]
+    bad = _first_bad_inner(curve, sols)
+    if bad is not None:
+        return bad
     t_curve = time.perf_counter() - t1
     stats = {"curve_points": len(curve)}
     if not any(r["status"] == "optimal" for r in curve):
@@ -681,6 +721,9 @@ def _solve_two_speed(problem, wcs, req, o, scales, t0) -> OptimisationResult:
     t1 = time.perf_counter()
     curve = [row(s, run(s)) for s in scales]
     t_curve = time.perf_counter() - t1
+    bad = _first_bad_inner(curve, [run(s) for s in scales])
+    if bad is not None:
+        return bad
     stats = {"curve_points": len(curve), "inner": "optikit.problems.two_speed.solve",
              "steps_excluded_at_scale_max": len(allowed)}
     feas = [i for i, c in enumerate(curve) if c["status"] == "optimal"]

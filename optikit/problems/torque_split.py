@@ -432,6 +432,8 @@ class CycleSplit:
     candidates
         Level-1 grid powers for the split map: ``shares`` (k), ``both`` (k × n),
         ``front`` (n), ``rear`` (n), infeasible entries +inf. [W]
+    nan_steps
+        Steps where some candidate's battery power evaluated to NaN (a fault, reported). [-]
     """
 
     cycle: object
@@ -451,6 +453,7 @@ class CycleSplit:
     soc_end: float = 0.0
     candidates: dict = field(default_factory=dict, repr=False)
     p: np.ndarray = field(default=None, repr=False)
+    nan_steps: np.ndarray = field(default=None, repr=False)
 
     @property
     def kwh_per_km(self) -> float:
@@ -519,8 +522,12 @@ def optimal_split(evaluator: SplitEvaluator, prep, p: np.ndarray, *, grid_points
         it += 1
         soc_dm = ca.DM(soc).T
 
+        nan = np.zeros(n, bool)
+
         def masked(P, bad):
-            return np.where(bad | idle_bad, np.inf, P)
+            nonlocal nan
+            nan |= np.isnan(P).any(axis=0) if P.ndim == 2 else np.isnan(P)
+            return np.where(bad | idle_bad | np.isnan(P), np.inf, P)  # a NaN is never chosen (and is reported)
 
         Pg, badg = evaluator.uniform(soc_dm, prep.data_dm, grid, 1.0, 1.0, p_dm)
         Pg = masked(Pg, badg)
@@ -569,10 +576,11 @@ def optimal_split(evaluator: SplitEvaluator, prep, p: np.ndarray, *, grid_points
     energy = float(totals[_I_P])
     sep = float(np.sum(np.where(found, P_opt, Y[_I_P]) * dt))
     cands = {"shares": grid, "both": Pg, "front": Pf, "rear": Pr} if keep_candidates else {}
+    nan |= ~np.isfinite(Y[_I_P])
     return CycleSplit(cycle=prep.cycle, mode=mode.astype(int), share=share, power_w=Y[_I_P].copy(),
-                      feasible=found | exempt, exempt=exempt, ctrl=ctrl, f_req_n=f_req, energy_j=energy,
+                      feasible=found | exempt | nan, exempt=exempt, ctrl=ctrl, f_req_n=f_req, energy_j=energy,
                       distance_m=float(data[0] @ dt), separable_gap_j=energy - sep, soc_iterations=it, Y=Y,
-                      totals=totals, soc_end=soc_end, candidates=cands, p=p)
+                      totals=totals, soc_end=soc_end, candidates=cands, p=p, nan_steps=nan)
 
 
 # ----------------------------------------------------------------------------
@@ -1017,9 +1025,10 @@ def optimise_split(problem: Problem, wcs, req: Requirements, *, optimise_ratios:
                     closest = ((a, b), m)
                 continue
             sps, J = inner(a, b)
-            ok = all(s.feasible.all() for s in sps)
+            ok = all(s.feasible.all() for s in sps) and math.isfinite(J)
             scan.append({"front_gear_ratio": a, "rear_gear_ratio": b, "kwh_per_km": J if ok else None,
-                         "binding": None if ok else "cycle traction envelope"})
+                         "binding": None if ok else "cycle traction envelope" if math.isfinite(J)
+                         else "NaN in battery power"})
             if ok and (best is None or J < best[2]):
                 best = (a, b, J)
         stats["scan_points"] = len(pts)
@@ -1079,6 +1088,15 @@ def optimise_split(problem: Problem, wcs, req: Requirements, *, optimise_ratios:
     m = margins_at(gf, gr)
     params = {"front_gear_ratio": gf, "gear_ratio": gr, "torque_scale": scale, "front_torque_scale": scale}
     design_problem = with_powertrain(problem, front_gear_ratio=gf, gear_ratio=gr, torque_scale=scale)
+    for sp in sps:  # a NaN is never a number to optimise on: name the first one
+        if sp.nan_steps is not None and sp.nan_steps.any():
+            k = int(np.flatnonzero(sp.nan_steps)[0])
+            where = (f"cycle '{sp.cycle.name}' step {k} (t = {sp.cycle.time_s[k + 1]:g} s, "
+                     f"{sp.cycle.steps()['speed_mps'][k] * 3.6:.1f} km/h)")
+            return SplitSolution(design_problem, params, sps, math.nan, "nan", f"battery power at {where}",
+                                 f"non-finite battery power (NaN) at ratios front {gf:.6g}, rear {gr:.6g}, scale "
+                                 f"{scale:g}: first at {where} ({int(sp.nan_steps.sum())} step(s))", m, stats,
+                                 scan, unmeet, preps)
     bind = binding_requirement(m)
     if bind is not None:
         return SplitSolution(design_problem, params, sps, J, "infeasible", bind,

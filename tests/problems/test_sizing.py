@@ -130,3 +130,20 @@ def test_requirement_no_design_can_meet(head, layout):
     assert r.binding == "gradeability_force_n"
     assert r.objective_kwh_per_km is None
     assert all(c["status"] == "infeasible" for c in r.extra["tradeoff"])
+
+
+def test_nan_in_an_evaluation_is_named(monkeypatch, head):
+    real = sizing.ExactGrid.__call__
+
+    def with_nan(self, designs):
+        J, ok = real(self, designs)
+        designs = list(designs)
+        hit = [i for i, (s, g) in enumerate(designs) if abs(s - 1.4) < 1e-9]
+        if hit:  # a fault in the evaluation of one scale
+            self.nan_designs.append(designs[hit[0]])
+        return J, ok
+
+    monkeypatch.setattr(sizing.ExactGrid, "__call__", with_nan)
+    r = sizing.solve(problem("single", {"scale_min": 0.8, "scale_max": 2.0, "scale_grid_points": 7}), [head])
+    assert r.status == "nan" and r.objective_kwh_per_km is None
+    assert "NaN" in r.message and r.last_iterate["torque_scale"] == pytest.approx(1.4)

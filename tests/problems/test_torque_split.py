@@ -218,3 +218,19 @@ def test_orchestrator_run_folder_and_forward_runs(tmp_path, head):
     assert {x["label"] for x in runs if x["role"] == "comparison"} == {
         "comparison: optimum (derived split map)", "comparison: dual, equal split (thesis)",
         "comparison: single elfa-200 at 7.21"}
+
+
+def test_nan_in_an_evaluation_is_named(monkeypatch, head):
+    real = ts.SplitEvaluator.uniform
+
+    def uniform_with_nan(self, *a, **k):
+        P, bad = real(self, *a, **k)
+        P = P.copy()
+        P[:, 17] = np.nan  # a fault in one step's evaluation
+        return P, bad
+
+    monkeypatch.setattr(ts.SplitEvaluator, "uniform", uniform_with_nan)
+    r = ts.solve(dual_problem({"compare": False}), [head])
+    assert r.status == "nan" and r.objective_kwh_per_km is None
+    assert "NaN" in r.message and "step 17" in r.binding
+    assert r.last_iterate is not None
