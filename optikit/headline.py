@@ -11,7 +11,10 @@ Designs, all on the problem's truck, battery and cycle:
    the derived shift map;
 5. ``dual, thesis``: two elfa-160, +250 kg, equal split (section 6.2);
 6. ``dual optimum``: the torque-split study (mode and share at every step,
-   idle motor decoupled, both ratios), executed by the derived split map.
+   idle motor decoupled, the thesis's 7.21 ratios kept), executed by the
+   derived split map.  (Optimising both ratios too is ``[study]
+   optimise_ratios = true`` in ``problems/torque_split.toml``: it takes about a
+   minute longer.)
 
 Each design's backward energy is what the model claims (for the optima: with
 the derived controller, not the per-step optimum, so that backward and forward
