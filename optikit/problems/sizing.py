@@ -818,12 +818,9 @@ def plot_tradeoff(result: OptimisationResult, path) -> Path:
     ax.set_xlabel("motor torque scale s [-]")
     ax.set_ylabel("battery energy [kWh/km]")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from optikit.results.plots import save_figure
+
+    return save_figure(fig, path)
 
 
 def write_plots(result: OptimisationResult, folder) -> list[Path]:

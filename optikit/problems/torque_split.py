@@ -1405,12 +1405,9 @@ def plot_split_map(split_map: SplitMap, path) -> Path:
         ax.set_xlabel("speed [km/h]")
         ax.set_ylabel("demanded wheel force [kN]")
     fig.suptitle(split_map.name)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from optikit.results.plots import save_figure
+
+    return save_figure(fig, path)
 
 
 def plot_motors(result: OptimisationResult, folder, stem: str = "operating_points") -> list[Path]:

@@ -21,6 +21,18 @@ __all__ = ["efficiency_map_with_points", "operating_points", "objective_scan", "
 LEVELS = [0.5, 0.7, 0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.95, 0.96, 0.97, 0.98]
 
 
+def save_figure(fig, path) -> Path:
+    """Lay out, write (creating the folder) and close a figure; the path written."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _plt():
     import matplotlib
 
@@ -89,12 +101,7 @@ def efficiency_map_with_points(problem, motor, inverter, points_df, path, title:
     ax.set_xlabel("motor speed [rpm]")
     ax.set_ylabel("motor torque [N·m]")
     ax.set_title(title or f"{problem.name}: {motor.name}")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def objective_scan(x, kwh_per_km, path, optimum=None, baseline=None, xlabel: str = "ratio [-]"):
@@ -113,12 +120,7 @@ def objective_scan(x, kwh_per_km, path, optimum=None, baseline=None, xlabel: str
     ax.set_ylabel("battery energy [kWh/km]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def shift_map_figure(shift_map, speed_mps, accel_mps2, gears, path, title: str = ""):
@@ -144,12 +146,7 @@ def shift_map_figure(shift_map, speed_mps, accel_mps2, gears, path, title: str =
     ax.set_title(title or shift_map.name)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, markerscale=3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def headline_figure(rows, path, title: str = ""):
@@ -172,7 +169,4 @@ def headline_figure(rows, path, title: str = ""):
     ax.set_ylabel("battery energy per km [kWh/km]")
     ax.set_title(title or "headline study")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

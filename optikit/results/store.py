@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import importlib
 import json
 import os
 import platform
@@ -39,7 +40,7 @@ def versions() -> dict:
     out = {"python": platform.python_version()}
     for mod in ("optikit", "casadi", "numpy", "scipy", "pandas", "cvxpy"):
         try:
-            out[mod] = __import__(mod).__version__
+            out[mod] = importlib.import_module(mod).__version__
         except Exception:  # noqa: BLE001 - a missing optional library is just not listed
             pass
     return out
