@@ -136,7 +136,7 @@ class BackwardModel:
         self.two_speed = pt.layout == "two-speed"
         self.blending = pt.blending
         self.param_names = tuple(PARAMETERS)
-        self._pidx = {n: i for i, n in enumerate(self.param_names)}
+        self.param_index = {n: i for i, n in enumerate(self.param_names)}
 
     # ------------------------------------------------------------------
     # Parameters
@@ -176,7 +176,7 @@ class BackwardModel:
         d = self.default_parameters()
         for src in (values or {}), overrides:
             for k, v in src.items():
-                if k not in self._pidx:
+                if k not in self.param_index:
                     from optikit.errors import ConfigError, did_you_mean
 
                     raise ConfigError(f"unknown model parameter '{k}'{did_you_mean(k, self.param_names)}")
@@ -196,9 +196,9 @@ class BackwardModel:
     # ------------------------------------------------------------------
     # Physics of one step
     # ------------------------------------------------------------------
-    def _symbolic_sets(self, p):
+    def parameter_sets(self, p):
         """Parameter dataclasses with symbols from the parameter vector ``p``."""
-        P = {n: p[i] for n, i in self._pidx.items()}
+        P = {n: p[i] for n, i in self.param_index.items()}
         pr = self.problem
         truck = dataclasses.replace(
             pr.truck,
@@ -226,11 +226,11 @@ class BackwardModel:
 
     def effective_mass_kg(self, p):
         """Vehicle mass including motor scaling and the second motor. [kg]"""
-        return self._symbolic_sets(p)[4]
+        return self.parameter_sets(p)[4]
 
     def truck_with(self, p):
         """The truck dataclass with the parameter vector's values (symbols allowed)."""
-        return self._symbolic_sets(p)[1]
+        return self.parameter_sets(p)[1]
 
     def _axle(self, axle, force_n, speed_mps, ratio, r_w, eta, engaged):
         """Torque, speed, current, losses and electrical power of one axle's motor.
@@ -267,7 +267,7 @@ class BackwardModel:
         The cycle imposes (v, a, grade); the wheel force demand follows from
         Newton's law and the road load, then :meth:`powertrain_response`.
         """
-        P, truck, rear, front, mass = self._symbolic_sets(p)
+        P, truck, rear, front, mass = self.parameter_sets(p)
         v, a, grade, dt, moving = (data[i] for i in range(5))
         f_req = moving * vehicle.wheel_force_demand_n(truck, v, a, grade, mass)
         return self.powertrain_response(soc, v, f_req, dt, moving, ctrl, p)
@@ -299,7 +299,7 @@ class BackwardModel:
         -------
         (soc_next, outputs) with outputs as in :data:`OUTPUTS`.
         """
-        P, truck, rear, front, mass = self._symbolic_sets(p)
+        P, truck, rear, front, mass = self.parameter_sets(p)
         pt = self.problem.powertrain
         bat = self.problem.battery
         gear, share_f, regen_share_f, on_f, on_r = (ctrl[i] for i in range(5))
@@ -440,7 +440,7 @@ class BackwardModel:
         step = self.step_function
         if jit:
             ins = step.sx_in()
-            step = ca.Function("step_jit", ins, step.call(ins), _jit_options())
+            step = ca.Function("step_jit", ins, step.call(ins), jit_options())
         acc = step.mapaccum("steps", n_steps)
         soc0 = ca.MX.sym("soc0")
         data = ca.MX.sym("data", len(DATA_ROWS), n_steps)
@@ -450,7 +450,7 @@ class BackwardModel:
         totals = ca.mtimes(Y, data[3, :].T)
         return ca.Function("cycle", [soc0, data, ctrl, p], [Y, totals, socs[-1]],
                            ["soc0", "data", "ctrl", "p"], ["Y", "totals", "soc_end"],
-                           _jit_options() if jit else {})
+                           jit_options() if jit else {})
 
     @functools.lru_cache(maxsize=16)
     def totals_function(self, n_steps: int, jit: bool = False) -> ca.Function:
@@ -461,7 +461,7 @@ class BackwardModel:
         n_inf = ca.sum2(Y[_IDX["infeasible"], :] > 0.5)
         return ca.Function("totals", [soc0, data, ctrl, p], [totals, soc_end, n_inf],
                            ["soc0", "data", "ctrl", "p"], ["totals", "soc_end", "n_infeasible"],
-                           _jit_options() if jit else {})
+                           jit_options() if jit else {})
 
     def prepare(self, cycle, ctrl: np.ndarray | None = None) -> "PreparedCycle":
         """Cycle data and controls converted once to CasADi matrices, for repeated evaluation."""
@@ -534,21 +534,35 @@ def jit_available() -> bool:
     return shutil.which("gcc") is not None or shutil.which("cc") is not None
 
 
+_JIT_DIR: str | None = None
+
+
 def _jit_dir() -> str:
+    """A private temporary folder for the C files of CasADi's JIT, removed at exit."""
+    import atexit
     import os
+    import shutil
     import tempfile
 
-    d = os.path.join(tempfile.gettempdir(), f"optikit-jit-{os.getuid() if hasattr(os, 'getuid') else 0}")
-    os.makedirs(d, exist_ok=True)
-    return d
+    global _JIT_DIR
+    if _JIT_DIR is None or not os.path.isdir(_JIT_DIR):
+        _JIT_DIR = tempfile.mkdtemp(prefix=f"optikit-jit-{os.getpid()}-")
+        atexit.register(shutil.rmtree, _JIT_DIR, True)
+    return _JIT_DIR
 
 
-def _jit_options() -> dict:
-    """CasADi JIT with the system C compiler; sources and objects go to a temporary folder."""
-    d = _jit_dir()
-    return {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_temp_suffix": True,
-            "jit_name": "optikit_jit",
-            "jit_options": {"flags": ["-O3"], "verbose": False, "directory": d}}
+def jit_options() -> dict:
+    """Options compiling a CasADi Function to C with the system compiler ({} when there is none).
+
+    Sources and objects go to a per-process temporary folder removed at exit
+    (CasADi's own clean-up would run after that and warn, so it is off).
+    """
+    import os
+
+    if not jit_available():
+        return {}
+    return {"jit": True, "compiler": "shell", "jit_cleanup": False,
+            "jit_options": {"flags": ["-O3"], "verbose": False, "cleanup": False, "directory": _jit_dir() + os.sep}}
 
 
 def output_index(name: str) -> int:

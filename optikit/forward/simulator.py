@@ -189,7 +189,7 @@ class ForwardModel:
     def plant_gains_mps2(self, p) -> dict[str, float]:
         """Acceleration per unit pedal when braking and in traction (largest, first gear). [m/s²]"""
         bm = self.backward
-        P, truck, rear, front, mass = bm._symbolic_sets(p)
+        P, truck, rear, front, mass = bm.parameter_sets(p)
         k_m = truck.rotating_mass_factor * mass
         f_env = transmission.wheel_force_n(rear.motor.max_torque_nm, P["gear_ratio"], P["wheel_radius_m"],
                                            P["gearbox_efficiency"])
@@ -225,7 +225,7 @@ class ForwardModel:
         pt = self.problem.powertrain
         S = {n: x[i] for n, i in _SIDX.items()}
         D = {n: drv[i] for i, n in enumerate(DRIVER_ROWS)}
-        P, truck, rear, front, mass = bm._symbolic_sets(p)
+        P, truck, rear, front, mass = bm.parameter_sets(p)
         r_w, eta = P["wheel_radius_m"], P["gearbox_efficiency"]
         dt = D["dt_s"]
         vr0, vr1, grade = ref[0], ref[1], ref[2]
@@ -292,7 +292,7 @@ class ForwardModel:
                 ctrl = [gear, share, regen_share, on_f, on_r]
         p_step = p
         if bm.two_speed:  # no regeneration while the gearbox shifts: the friction brakes take it all
-            i = bm._pidx["v_min_regen_mps"]
+            i = bm.param_index["v_min_regen_mps"]
             p_step = ca.vertcat(p[:i], p[i] + shifting * _BIG, p[i + 1:])
 
         # --- powertrain (the backward model's physics) and Newton's law

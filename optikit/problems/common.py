@@ -616,7 +616,7 @@ class RatioEvaluator:
 
     def _compiled(self, kind: str):
         import casadi as ca
-        from optikit.problems.dp import jit_options
+        from optikit.backward.model import jit_options
 
         key = (_physics_key(self.problem, self.smooth_eps if kind == "nlp" else 0.0, self.param), kind, self.B)
         if key in _COMPILED:

@@ -51,16 +51,14 @@ optimal costs, for many cost sequences.
 
 from __future__ import annotations
 
-import atexit
 import functools
 import math
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+
+from optikit.backward.model import jit_options
 
 __all__ = ["GearDP", "DPResult", "gear_dp", "gear_dp_values", "time_in_gear_cap", "jit_options"]
 
@@ -68,28 +66,6 @@ __all__ = ["GearDP", "DPResult", "gear_dp", "gear_dp_values", "time_in_gear_cap"
 CHUNK_STEPS = 64
 #: Largest time-in-gear cap (states per gear) accepted. [-]
 K_MAX = 60
-
-_JIT_DIR: str | None = None
-
-
-def _jit_dir() -> str:
-    """A private temporary folder for the C files of CasADi's JIT (removed at exit)."""
-    global _JIT_DIR
-    if _JIT_DIR is None or not os.path.isdir(_JIT_DIR):
-        _JIT_DIR = tempfile.mkdtemp(prefix=f"optikit-jit-{os.getpid()}-")
-        atexit.register(shutil.rmtree, _JIT_DIR, True)
-    return _JIT_DIR
-
-
-def jit_options() -> dict:
-    """Options compiling a CasADi Function to C with gcc, temporary files kept out of the working folder."""
-    if shutil.which("gcc") is None and shutil.which("cc") is None:
-        return {}
-    # the folder is removed at exit (CasADi's own clean-up would run after that and warn)
-    return {"jit": True, "compiler": "shell", "jit_cleanup": False,
-            "jit_options": {"flags": ["-O3"], "verbose": False, "cleanup": False,
-                            "directory": _jit_dir() + os.sep}}
-
 
 def time_in_gear_cap(dt_s: np.ndarray, min_time_s: float) -> int:
     """Smallest ``K`` such that any ``K`` consecutive steps last at least ``min_time_s``. [-]

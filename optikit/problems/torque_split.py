@@ -225,9 +225,9 @@ def _axles(problem: Problem, g_f, g_r, s_f=1.0, s_r=1.0):
 
 def _jit_opts(jit: bool) -> dict:
     if jit and jit_available():
-        from optikit.backward.model import _jit_options  # sources in a temporary folder
+        from optikit.backward.model import jit_options  # sources in a temporary folder
 
-        return _jit_options()
+        return jit_options()
     return {}
 
 
