@@ -37,8 +37,9 @@ def print_table(rows: list[dict], columns: list[str] | None = None, file=None) -
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
     print("  ".join(c.ljust(w) for c, w in zip(columns, widths)), file=file)
     print("  ".join("-" * w for w in widths), file=file)
+    numeric = [all(_num(row[i]) or row[i] in ("", "-") for row in cells) for i in range(len(columns))]
     for row in cells:
-        print("  ".join(v.rjust(w) if _num(v) else v.ljust(w) for v, w in zip(row, widths)), file=file)
+        print("  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(row, widths, numeric)), file=file)
 
 
 def print_mapping(d: dict, title: str | None = None, file=None) -> None:

@@ -21,8 +21,18 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-COLUMNS = ["design", "ratios", "backward_kwh_per_km", "forward_kwh_per_km", "gap_pct", "forward_saving_pct",
-           "range_km", "validation", "optimiser_status"]
+#: (column heading, row key, format) of the printed table.
+COLUMNS = (("design", "design", "{}"), ("ratios", "ratios", "{}"), ("backward kWh/km", "backward_kwh_per_km", "{:.4f}"),
+           ("forward kWh/km", "forward_kwh_per_km", "{:.4f}"), ("gap %", "gap_pct", "{:+.2f}"),
+           ("saving %", "forward_saving_pct", "{:+.2f}"), ("range km", "range_km", "{:.1f}"),
+           ("forward check", "validation", "{}"), ("optimiser", "optimiser_status", "{}"))
+
+
+def _table_rows(rows):
+    out = []
+    for r in rows:
+        out.append({head: ("-" if r.get(key) is None else fmt.format(r[key])) for head, key, fmt in COLUMNS})
+    return out
 
 
 def run(args) -> int:
@@ -49,7 +59,7 @@ def run(args) -> int:
     else:
         print(f"optikit study: {problem.name} on {res.cycle} (energy per km at the battery; saving vs baseline, "
               f"forward)")
-        _common.print_table(res.rows, COLUMNS)
+        _common.print_table(_table_rows(res.rows), [c[0] for c in COLUMNS])
         print(f"total time {res.timings_s['total']:.1f} s" + (f"; figures and tables in {res.run_dir}"
                                                                if res.run_dir else ""))
     return 0 if res.status == "ok" else 1
