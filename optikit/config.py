@@ -247,8 +247,12 @@ class Motor:
 
     @property
     def generating_power_w(self):
-        """P_gen of eq 3.14. [W]"""
-        return self.regen_power_w if self.regen_power_w > 0 else self.peak_power_w
+        """P_gen of eq 3.14: ``regen_power_w``, or the peak power when it is 0 (a symbol is taken as given). [W]"""
+        try:
+            given = float(self.regen_power_w) > 0.0
+        except (TypeError, RuntimeError):  # a CasADi symbol
+            given = True
+        return self.regen_power_w if given else self.peak_power_w
 
     def scaled(self, s):
         """The same motor scaled in torque by ``s`` (sizing studies).
@@ -257,7 +261,7 @@ class Motor:
         scale with ``s``, the copper constant with ``1/s`` (k_T and the corner
         speed are unchanged), the mass with ``s``.  ``s`` may be a CasADi symbol.
         """
-        regen = self.regen_power_w if self.regen_power_w > 0 else self.peak_power_w
+        regen = self.generating_power_w
         return dataclasses.replace(
             self,
             max_torque_nm=self.max_torque_nm * s,

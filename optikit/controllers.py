@@ -519,3 +519,9 @@ def load_controllers(path) -> dict:
                               label)
     return {"shift_map": ShiftMap.from_dict(data["shift_map"], label) if "shift_map" in data else None,
             "split_map": SplitMap.from_dict(data["split_map"], label) if "split_map" in data else None}
+
+
+def default_shift_map(problem) -> ShiftMap:
+    """The shift map a two-speed problem runs without one: :meth:`ShiftMap.at_speed_kmh` at
+    ``powertrain.shift_speed_kmh`` (both the backward model and the forward simulator use it)."""
+    return ShiftMap.at_speed_kmh(problem.powertrain.shift_speed_kmh, name="problem-shift-speed")

@@ -60,26 +60,26 @@ def load_problem_cycle(problem: Problem, cycle: str | None = None):
     return load_cycle(name, traction_accel_mps2=traction_accel_limit_fn(problem))
 
 
-def controls_for(model: BackwardModel, cycle, shift_map=None, split_map=None) -> np.ndarray:
+def controls_for(model: BackwardModel, cycle, shift_map=None, split_map=None, params: dict | None = None) -> np.ndarray:
     """Per-step controls of the backward model when controllers run the powertrain.
 
     Two-speed: the gear from ``shift_map`` (default: the thesis's rule, shift at
     the problem's ``shift_speed_kmh`` both ways, with a minimum time in gear).  Dual: share and modes from
-    ``split_map`` (default: the fixed ``front_share`` with both motors on).
+    ``split_map`` (default: the fixed ``front_share`` with both motors on),
+    looked up at the wheel-force demand of the model with ``params``.
     """
-    from optikit.controllers import ShiftMap
+    from optikit.controllers import default_shift_map
 
     data = model.cycle_data(cycle)
     n = data.shape[1]
     ctrl = model.default_controls(n)
-    pt = model.problem.powertrain
     if model.two_speed:
         if shift_map is None:  # the forward simulator's default too
-            shift_map = ShiftMap.at_speed_kmh(pt.shift_speed_kmh, name="problem-shift-speed")
+            shift_map = default_shift_map(model.problem)
         ctrl[0] = shift_map.gear_sequence(data[0], data[1], data[3])
     if model.dual and split_map is not None:
-        truck = model.problem.truck
-        mass = model.effective_mass_kg(model.parameter_vector())
+        p = model.parameter_vector(params or {})
+        truck, mass = model.truck_with(p), model.effective_mass_kg(p)
         f_req = data[4] * vehicle.wheel_force_demand_n(truck, data[0], data[1], data[2], mass)
         share, on_f, on_r = split_map.lookup(f_req, data[0])
         ctrl[1] = share
@@ -109,7 +109,7 @@ def simulate(problem: Problem, cycle=None, *, params: dict | None = None, strict
     if not isinstance(cycle, Cycle):
         cycle = load_problem_cycle(problem, cycle)
     model = BackwardModel(problem)
-    ctrl = controls_for(model, cycle, shift_map, split_map)
+    ctrl = controls_for(model, cycle, shift_map, split_map, params)
     res = model.evaluate(cycle, params=params, ctrl=ctrl)
     if strict and res.summary["infeasible_steps"]:
         ts = res.timeseries

@@ -253,8 +253,7 @@ class BackwardModel:
             "inverter_conduction": keep * il["conduction"],
             "inverter_switching": keep * il["switching"],
         }
-        p_el = torque * omega + parts["motor_copper"] + parts["motor_hysteresis"] + parts["motor_eddy"] + \
-            parts["motor_windage"]
+        p_el = motor_c.electrical_power_w(axle.motor, torque, omega, loss_w=keep * ml["total"])
         p_dc = p_el + parts["inverter_conduction"] + parts["inverter_switching"]
         return {"omega": omega, "torque": torque, "current": keep * ml["current_a"], "parts": parts,
                 "p_dc": p_dc, "t_env": motor_c.max_torque_nm(axle.motor, omega),
@@ -316,13 +315,12 @@ class BackwardModel:
         # --- traction demand per axle, clipped at the envelope
         def trac(axle, share, ratio, engaged):
             omega = transmission.motor_speed_rad_s(v, ratio, r_w)
-            t_req = share * f_trac * r_w / (ratio * eta)
+            f_share = share * f_trac  # >= 0: the driving branch of the transmission
+            t_req = transmission.motor_torque_nm(f_share, ratio, r_w, eta)
             t_env = motor_c.max_torque_nm(axle.motor, omega)
-            t_del = fmin(t_req, t_env, 10.0)
-            f_del = t_del * ratio * eta / r_w
+            f_del = fmin(f_share, transmission.traction_envelope_force_n(axle.motor, v, ratio, r_w, eta), 1000.0)
             margin = where_positive(engaged - 0.5, t_env - t_req, 1e9 + 0.0 * t_req, 0.1)
-            cap = motor_c.regen_torque_limit_nm(axle.motor, omega) * ratio / (r_w * eta)
-            cap = engaged * cap
+            cap = engaged * transmission.regen_capacity_force_n(axle.motor, v, ratio, r_w, eta)
             ospd = where_positive(engaged - 0.5, axle.motor.max_speed_rad_s - omega, 1e9 + 0.0 * omega, 0.1)
             return f_del, margin, cap, ospd
 
@@ -342,12 +340,8 @@ class BackwardModel:
             bl = brakes.serial(f_brake_del, cap_r, truck.front_brake_share)
         elif self.blending == "parallel":
             if self.dual:
-                regen_tot = pt.parallel_regen_share * f_brake_del
-                bl_d = brakes.dual(regen_tot, cap_f, cap_r, regen_share_f)
-                fric = f_brake_del - bl_d["regen_front"] - bl_d["regen_rear"]
-                bl = {"regen_rear": bl_d["regen_rear"], "regen_front": bl_d["regen_front"],
-                      "friction_front": truck.front_brake_share * fric,
-                      "friction_rear": (1.0 - truck.front_brake_share) * fric}
+                bl = brakes.parallel_dual(f_brake_del, cap_f, cap_r, pt.parallel_regen_share, regen_share_f,
+                                          truck.front_brake_share)
             else:
                 bl = brakes.parallel(f_brake_del, cap_r, pt.parallel_regen_share, truck.front_brake_share)
         else:  # dual

@@ -58,3 +58,15 @@ def dual(demand_n, capacity_front_n, capacity_rear_n, front_regen_share=0.5):
     rest = demand_n - regen_f - regen_r
     return {"regen_rear": regen_r, "regen_front": regen_f, "friction_front": 0.5 * rest,
             "friction_rear": 0.5 * rest}
+
+
+def parallel_dual(demand_n, capacity_front_n, capacity_rear_n, regen_share, front_regen_share, front_share):
+    """Parallel blending with a motor on each axle (fields as :func:`dual`).
+
+    The regenerative share of the demand is offered to the two motors as in
+    :func:`dual`; the friction brakes take the rest, split by ``front_share``.
+    """
+    m = dual(regen_share * demand_n, capacity_front_n, capacity_rear_n, front_regen_share)
+    friction = demand_n - m["regen_front"] - m["regen_rear"]
+    return {"regen_rear": m["regen_rear"], "regen_front": m["regen_front"], "friction_front": front_share * friction,
+            "friction_rear": (1.0 - front_share) * friction}

@@ -39,16 +39,7 @@ def max_torque_nm(motor, omega_rad_s):
 
 def regen_torque_limit_nm(motor, omega_rad_s):
     """Generating torque magnitude limit T_regen = min(T_max, P_gen / ω) (eq 3.14). [N·m]"""
-    p_gen = motor.regen_power_w if _is_pos(motor.regen_power_w) else motor.peak_power_w
-    return fmin(motor.max_torque_nm, p_gen / fmax(omega_rad_s, OMEGA_FLOOR_RAD_S, 1e-3), 10.0)
-
-
-def _is_pos(x) -> bool:
-    # regen_power_w = 0 means "equal to peak power"; a symbolic value is taken as given
-    try:
-        return float(x) > 0.0
-    except (TypeError, RuntimeError):
-        return True
+    return fmin(motor.max_torque_nm, motor.generating_power_w / fmax(omega_rad_s, OMEGA_FLOOR_RAD_S, 1e-3), 10.0)
 
 
 def current_a(motor, torque_nm, omega_rad_s):
@@ -83,9 +74,14 @@ def losses_w(motor, torque_nm, omega_rad_s):
     }
 
 
-def electrical_power_w(motor, torque_nm, omega_rad_s):
-    """Electrical power at the motor terminals, P_el = T ω + P_loss (> 0 motoring). [W]"""
-    return torque_nm * omega_rad_s + losses_w(motor, torque_nm, omega_rad_s)["total"]
+def electrical_power_w(motor, torque_nm, omega_rad_s, loss_w=None):
+    """Electrical power at the motor terminals, P_el = T ω + P_loss (> 0 motoring). [W]
+
+    ``loss_w`` gives the losses when the caller has them already (e.g. zero
+    for a decoupled motor); by default :func:`losses_w`.
+    """
+    loss = losses_w(motor, torque_nm, omega_rad_s)["total"] if loss_w is None else loss_w
+    return torque_nm * omega_rad_s + loss
 
 
 def efficiency(motor, torque_nm, omega_rad_s):

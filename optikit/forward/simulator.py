@@ -105,7 +105,7 @@ import pandas as pd
 from optikit.backward.model import LOSS_PARTS, OUTPUTS, BackwardModel, jit_available
 from optikit.components import motor as motor_c, transmission, vehicle
 from optikit.config import Problem
-from optikit.controllers import ShiftMap, SplitMap, shift_decision
+from optikit.controllers import ShiftMap, SplitMap, default_shift_map, shift_decision
 from optikit.errors import ConfigError
 from optikit.forward.driver import DriverSettings, check_loop_stability
 from optikit.nonsmooth import clip, fabs, fmax, where_positive
@@ -148,11 +148,6 @@ def _vec(expr_dict, names):
     return ca.vertcat(*[expr_dict[n] for n in names])
 
 
-def default_shift_map(problem: Problem) -> ShiftMap:
-    """The shift map a two-speed problem runs without one: :meth:`ShiftMap.at_speed_kmh` at ``shift_speed_kmh``."""
-    return ShiftMap.at_speed_kmh(problem.powertrain.shift_speed_kmh, name="problem-shift-speed")
-
-
 class ForwardModel:
     """The forward simulator of one problem's truck, with its controllers.
 
@@ -187,11 +182,14 @@ class ForwardModel:
         return self.backward.layout
 
     def plant_gains_mps2(self, p) -> dict[str, float]:
-        """Acceleration per unit pedal when braking and in traction (largest, first gear). [m/s²]"""
+        """Acceleration per unit pedal when braking and in traction (largest: the larger ratio). [m/s²]"""
         bm = self.backward
         P, truck, rear, front, mass = bm.parameter_sets(p)
         k_m = truck.rotating_mass_factor * mass
-        f_env = transmission.wheel_force_n(rear.motor.max_torque_nm, P["gear_ratio"], P["wheel_radius_m"],
+        ratio = P["gear_ratio"]
+        if bm.two_speed:  # the gear with the most traction sets the loop gain
+            ratio = max(float(P["gear_ratio"]), float(P["gear_ratio_2"]))
+        f_env = transmission.wheel_force_n(rear.motor.max_torque_nm, ratio, P["wheel_radius_m"],
                                            P["gearbox_efficiency"])
         if bm.dual:
             f_env = f_env + transmission.wheel_force_n(front.motor.max_torque_nm, P["front_gear_ratio"],

@@ -157,7 +157,7 @@ def validate(problem: Problem, cycle=None, *, params: dict | None = None, shift_
         shift_map = default_shift_map(problem)
 
     model = BackwardModel(problem)
-    ctrl = controls_for(model, cycle, shift_map, split_map)
+    ctrl = controls_for(model, cycle, shift_map, split_map, params)
     bwd = model.evaluate(cycle, params=params, ctrl=ctrl)
     fwd = forward_simulate(problem, cycle, params=params, shift_map=shift_map, split_map=split_map, **forward_opts)
 

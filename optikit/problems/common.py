@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from optikit.components import motor as motor_c, transmission, vehicle
+from optikit.components import transmission, vehicle
 from optikit.config import Problem
 from optikit.errors import ConfigError, did_you_mean
 
@@ -146,12 +146,12 @@ def requirement_margins(problem: Problem, req: Requirements, axles) -> dict[str,
         w = transmission.motor_speed_rad_s(v_top, gr, t.wheel_radius_m)
         margin = m.max_speed_rad_s - w
         over = margin if over is None else _min(over, margin)
-        f_top = f_top + motor_c.max_torque_nm(m, w) * gr * eta / t.wheel_radius_m
+        f_top = f_top + transmission.traction_envelope_force_n(m, v_top, gr, t.wheel_radius_m, eta)
     g = req.gradeability_pct / 100.0
     f_road_grade = vehicle.road_load_force_n(t, 0.0, g, req.gradeability_mass_kg)
     f_start = 0.0
-    for m, gr in grade:
-        f_start = f_start + m.max_torque_nm * gr * eta / t.wheel_radius_m
+    for m, gr in grade:  # the envelope at standstill is T_max
+        f_start = f_start + transmission.traction_envelope_force_n(m, 0.0, gr, t.wheel_radius_m, eta)
     return {
         "top_speed_overspeed_rad_s": over,
         "top_speed_force_n": f_top - f_road_top,

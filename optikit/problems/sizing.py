@@ -82,7 +82,7 @@ import casadi as ca
 import numpy as np
 
 from optikit.backward.model import BackwardModel, output_index
-from optikit.components import motor as motor_c, vehicle
+from optikit.components import transmission, vehicle
 from optikit.config import Problem
 from optikit.errors import ConfigError
 from optikit.problems import torque_split as tsplit
@@ -172,9 +172,9 @@ def step_reasons_single(model: BackwardModel, data: np.ndarray, p: np.ndarray, r
     moving = data[4] > 0
     f_req = np.asarray(tsplit.demanded_force_n(model, data, p), dtype=float)
     with np.errstate(divide="ignore"):
-        g_hi = np.minimum(req.ratio_max, m.max_speed_rad_s * r_w / np.maximum(v, 1e-12))
+        g_hi = np.minimum(req.ratio_max, transmission.max_ratio_for_speed(m.max_speed_rad_s, np.maximum(v, 1e-12), r_w))
     runs = g_hi >= req.ratio_min
-    f_max = np.where(runs, np.asarray(motor_c.max_torque_nm(m, v * g_hi / r_w)) * g_hi * eta / r_w, 0.0)
+    f_max = np.where(runs, np.asarray(transmission.traction_envelope_force_n(m, v, g_hi, r_w, eta)), 0.0)
     reason = np.zeros(v.size, dtype=np.int8)
     reason[moving & ~runs] = 2
     reason[(reason == 0) & moving & (f_req > 0) & (f_req > f_max)] = 1

@@ -122,10 +122,10 @@ import pandas as pd
 
 from optikit.backward.model import BackwardModel, jit_available, output_index
 from optikit.backward.result import BackwardResult
-from optikit.components import motor as motor_c, transmission, vehicle
+from optikit.components import transmission, vehicle
 from optikit.config import Problem, load_param_set
 from optikit.controllers import MODE_BOTH, MODE_FRONT, MODE_REAR, SplitMap
-from optikit.errors import ConfigError
+from optikit.errors import InputError, ConfigError
 from optikit.problems.common import (OptimisationResult, Requirements, binding_requirement, check_study_keys,
                                      requirement_margins, resolve_cycles, study_option)
 
@@ -210,7 +210,7 @@ def ratio_limits(problem: Problem, req: Requirements, motors) -> list[tuple[floa
     r_w = problem.truck.wheel_radius_m
     out = []
     for m in motors:
-        g_top = m.max_speed_rad_s * r_w / v_top if v_top > 0 else math.inf
+        g_top = transmission.max_ratio_for_speed(m.max_speed_rad_s, v_top, r_w) if v_top > 0 else math.inf
         out.append((req.ratio_min, min(req.ratio_max, g_top)))
     return out
 
@@ -338,8 +338,7 @@ def envelope_forces_n(model: BackwardModel, data: np.ndarray, p: np.ndarray):
     out = []
     for m, g, s in ((pr.front_motor, P["front_gear_ratio"], P["front_torque_scale"]),
                     (pr.rear_motor, P["gear_ratio"], P["torque_scale"])):
-        w = transmission.motor_speed_rad_s(data[0], g, r_w)
-        out.append(np.asarray(motor_c.max_torque_nm(m.scaled(s), w)) * g * eta / r_w)
+        out.append(np.asarray(transmission.traction_envelope_force_n(m.scaled(s), data[0], g, r_w, eta)))
     return out
 
 
@@ -373,10 +372,10 @@ def step_reasons(model: BackwardModel, data: np.ndarray, p: np.ndarray, req: Req
     for m, s in ((pr.front_motor, P["front_torque_scale"]), (pr.rear_motor, P["torque_scale"])):
         ms = m.scaled(s)
         with np.errstate(divide="ignore"):
-            g_hi = np.minimum(req.ratio_max, ms.max_speed_rad_s * r_w / np.maximum(v, 1e-12))
+            g_hi = np.minimum(req.ratio_max, transmission.max_ratio_for_speed(ms.max_speed_rad_s, np.maximum(v, 1e-12),
+                                                                              r_w))
         runs = g_hi >= req.ratio_min
-        w = v * g_hi / r_w
-        f_max += np.where(runs, np.asarray(motor_c.max_torque_nm(ms, w)) * g_hi * eta / r_w, 0.0)
+        f_max += np.where(runs, np.asarray(transmission.traction_envelope_force_n(ms, v, g_hi, r_w, eta)), 0.0)
         runs_any |= runs
         runs_all &= runs
     reason = np.zeros(v.size, dtype=np.int8)
@@ -853,10 +852,10 @@ def cycle_constraints(model: BackwardModel, preps, exempt, p) -> ca.MX:
         f_req = vehicle.wheel_force_demand_n(truck, v, a, gr, mass)
         env = 0.0
         for m, g in axles:
-            env = env + motor_c.max_torque_nm(m, v * g / r_w) * g * eta / r_w
+            env = env + transmission.traction_envelope_force_n(m, v, g, r_w, eta)
         cons.append(ca.fmin(env - f_req, env) / 1e4)  # braking steps (f_req < 0) hold trivially
     for m, g in axles:
-        cons.append((m.max_speed_rad_s - v_max * g / r_w) / 100.0)
+        cons.append((m.max_speed_rad_s - transmission.motor_speed_rad_s(v_max, g, r_w)) / 100.0)
     return ca.vertcat(*cons)
 
 
@@ -1160,8 +1159,10 @@ def reference_traces(problem: Problem, wcs) -> tuple[list, list[str]]:
             name = c.name.split("[:")[0]
             try:
                 ref = load_problem_cycle(single, c.source or name)
-            except Exception:  # noqa: BLE001 - a user trace without its source: keep the optimisation trace
+            except InputError as exc:  # the source cannot be re-read: keep the optimisation trace, and say so
                 ref = None
+                notes.append(f"{wc.name}: not re-converted for the single elfa-200 ({exc}); the comparison uses "
+                             "the dual truck's trace")
             if ref is not None:
                 if "[:" in c.name:  # a head of the mission (tests): the same length of the reference trace
                     ref = ref.head(c.duration_s)
