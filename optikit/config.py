@@ -29,6 +29,7 @@ from typing import Any, get_type_hints
 
 from optikit.errors import ConfigError, did_you_mean
 from optikit.io import read_text
+from optikit.units import J_PER_KWH
 
 __all__ = [
     "Truck",
@@ -366,7 +367,7 @@ class Battery:
     @property
     def capacity_j(self):
         """Nominal energy content, usable energy / SoC window. [J]"""
-        return self.usable_energy_kwh * 3.6e6 / (self.soc_max - self.soc_min)
+        return self.usable_energy_kwh * J_PER_KWH / (self.soc_max - self.soc_min)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,9 @@ def test_headline_study_short_cycle(short_cycle, capsys, _results_in_tmp):
     rows = {r["design"]: r for r in out["rows"]}
     assert list(rows) == ["baseline", "single-speed optimum", "two-speed, thesis", "two-speed optimum",
                           "dual, thesis", "dual optimum"]
-    # the baseline row is the plain backward model of the problem, computed independently here
+    # wiring: the baseline row is the plain backward simulation of the problem (whose physics the component
+    # and backward tests check against hand calculations); the checks below are relations between designs
+    # and the forward simulator's independent replay
     prob = load_problem(ROOT / "problems" / "baseline.toml")
     ref = simulate(prob, short_cycle)
     assert rows["baseline"]["backward_kwh_per_km"] == pytest.approx(ref.kwh_per_km, rel=1e-9)

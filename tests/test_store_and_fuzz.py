@@ -8,6 +8,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
@@ -76,9 +77,10 @@ def test_time_csv_reader_fuzz_bytes(tmp_path, data):
     p = tmp_path / "fuzz.csv"
     p.write_bytes(data)
     try:
-        read_time_csv(p)
+        cyc = read_time_csv(p)
     except InputError:
-        pass
+        return
+    assert (cyc.speed_mps >= 0).all() and (np.diff(cyc.time_s) > 0).all() and np.isfinite(cyc.grade).all()
 
 
 _cells = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.text(max_size=6),
@@ -152,9 +154,20 @@ def test_readers_fuzz_bytes(tmp_path, reader, data):
     p = tmp_path / ("f.toml" if reader in ("sweep", "controllers") else "f.csv")
     p.write_bytes(data)
     try:
-        _readers()[reader](str(p))
+        out = _readers()[reader](str(p))
     except InputError:
-        pass
+        return
+    _check_read(reader, out)
+
+
+def _check_read(reader, out):
+    """What a successful read guarantees."""
+    if reader in ("vecto", "cycle-any"):
+        assert (out.speed_mps >= 0).all() and (np.diff(out.time_s) > 0).all()
+    elif reader == "map":
+        assert out.n_points >= 1 and np.all((out.efficiency > 0) & (out.efficiency <= 1))
+    elif reader == "controllers":
+        assert set(out) == {"shift_map", "split_map"}
 
 
 _vecto_cols = st.sampled_from(["distance_m", "target_speed_kmh", "grade_pct", "stop_s", "pto_cycle_flag", "v"])
@@ -170,9 +183,10 @@ def test_csv_readers_fuzz_structured(tmp_path, reader, cols, data):
     p = tmp_path / "f.csv"
     p.write_text("\n".join([",".join(header)] + [",".join(r) for r in rows]) + "\n")
     try:
-        _readers()[reader](str(p))
+        out = _readers()[reader](str(p))
     except InputError:
-        pass
+        return
+    _check_read(reader, out)
 
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+from optikit.units import J_PER_KWH
 
-J_PER_KWH = 3.6e6
 
 
 @dataclass(frozen=True, eq=False)

@@ -109,11 +109,11 @@ from optikit.controllers import ShiftMap, SplitMap, default_shift_map, shift_dec
 from optikit.errors import ConfigError
 from optikit.forward.driver import DriverSettings, check_loop_stability
 from optikit.nonsmooth import clip, fabs, fmax, where_positive
+from optikit.units import J_PER_KWH
 
 __all__ = ["ForwardModel", "ForwardResult", "simulate", "default_shift_map", "STATE_ROWS", "REF_ROWS", "DRIVER_ROWS",
            "SERIES"]
 
-J_PER_KWH = 3.6e6
 
 #: Reference inputs per step.
 REF_ROWS = ("speed_ref_start_mps", "speed_ref_end_mps", "grade")

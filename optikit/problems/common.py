@@ -61,13 +61,13 @@ import numpy as np
 from optikit.components import transmission, vehicle
 from optikit.config import Problem
 from optikit.errors import ConfigError, did_you_mean
+from optikit.units import J_PER_KWH
 
 __all__ = ["Requirements", "OptimisationResult", "requirement_margins", "binding_requirement", "STATUSES",
            "STUDY_KINDS", "study_kind", "COMMON_STUDY_KEYS", "check_study_keys", "study_option", "WeightedCycle",
            "resolve_cycles", "requirement_ratio_bounds", "RatioEvaluator", "unmeetable_table", "J_PER_KWH",
            "jsonable"]
 
-J_PER_KWH = 3.6e6
 
 STATUSES = ("optimal", "infeasible", "iteration-limit", "failed", "nan")
 

@@ -67,6 +67,7 @@ import pandas as pd
 from optikit.backward.model import BackwardModel, PARAMETERS, output_index
 from optikit.config import Motor, Powertrain, Problem, Truck, field_info
 from optikit.errors import ConfigError, did_you_mean
+from optikit.units import J_PER_KWH
 
 __all__ = [
     "ELASTICITY_PARAMETERS",
@@ -88,7 +89,6 @@ __all__ = [
     "write_battery_power_csv",
 ]
 
-J_PER_KWH = 3.6e6
 
 #: Parameters of :func:`elasticities` for one rear motor (dual layouts add the front motor's).
 ELASTICITY_PARAMETERS = ("mass_kg", "rolling_resistance", "cd_a_m2", "wheel_radius_m", "gearbox_efficiency",

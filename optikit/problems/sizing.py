@@ -83,6 +83,7 @@ import numpy as np
 
 from optikit.backward.model import BackwardModel, output_index
 from optikit.components import transmission, vehicle
+from optikit.units import J_PER_KWH
 from optikit.config import Problem
 from optikit.errors import ConfigError
 from optikit.problems import torque_split as tsplit
@@ -96,7 +97,7 @@ __all__ = ["solve", "tradeoff_single", "solve_single_joint", "plot_tradeoff", "w
 STUDY = "sizing"
 STUDY_KEYS = ("scale_min", "scale_max", "scale_grid_points", "ratio_scan_step", "smooth_eps", "optimise_ratios",
               "share_grid_points")
-J_PER_M_PER_KWH_PER_KM = 3600.0
+J_PER_M_PER_KWH_PER_KM = J_PER_KWH / 1000.0  # J/m per kWh/km
 
 _I_P = output_index("battery_power_w")
 _I_INF = output_index("infeasible")

@@ -123,6 +123,7 @@ import pandas as pd
 from optikit.backward.model import BackwardModel, jit_available, output_index
 from optikit.backward.result import BackwardResult
 from optikit.components import transmission, vehicle
+from optikit.units import J_PER_KWH
 from optikit.config import Problem, load_param_set
 from optikit.controllers import MODE_BOTH, MODE_FRONT, MODE_REAR, SplitMap
 from optikit.errors import InputError, ConfigError
@@ -135,7 +136,7 @@ __all__ = ["solve", "optimal_split", "derive_split_map", "evaluate_split_map", "
 
 STUDY = "torque-split"
 #: 1 kWh/km in J/m.
-J_PER_M_PER_KWH_PER_KM = 3600.0
+J_PER_M_PER_KWH_PER_KM = J_PER_KWH / 1000.0  # J/m per kWh/km
 MODE_NAMES = {MODE_BOTH: "both", MODE_FRONT: "front", MODE_REAR: "rear"}
 STUDY_KEYS = ("decouple_idle_motor", "optimise_ratios", "ratio_scan_points", "share_grid_points",
               "map_force_points", "map_speed_points", "compare", "max_outer_iterations", "jit")
@@ -1082,7 +1083,7 @@ def optimise_split(problem: Problem, wcs, req: Requirements, *, optimise_ratios:
     J = float(np.sum(weights * [s.kwh_per_km for s in sps]))
     stats["step_evaluations"] = ev.n_calls
     stats["soc_iterations"] = [s.soc_iterations for s in sps]
-    stats["separable_gap_kwh"] = [s.separable_gap_j / 3.6e6 for s in sps]
+    stats["separable_gap_kwh"] = [s.separable_gap_j / J_PER_KWH for s in sps]
     stats["time_s"] = time.perf_counter() - t0
     m = margins_at(gf, gr)
     params = {"front_gear_ratio": gf, "gear_ratio": gr, "torque_scale": scale, "front_torque_scale": scale}
@@ -1310,7 +1311,7 @@ def solve(problem: Problem, cycles=None, **opts) -> OptimisationResult:
         per_cycle.append({
             "cycle": wc.name, "weight": wc.weight, "kwh_per_km": s.kwh_per_km, "distance_km": s.distance_m / 1000.0,
             "mode_fraction": {MODE_NAMES[m]: float(np.mean(s.mode[mv] == m)) if mv.any() else 0.0 for m in MODE_NAMES},
-            "soc_iterations": s.soc_iterations, "separable_gap_kwh": s.separable_gap_j / 3.6e6,
+            "soc_iterations": s.soc_iterations, "separable_gap_kwh": s.separable_gap_j / J_PER_KWH,
             "infeasible_steps": int(np.count_nonzero(s.Y[_I_INF] > 0.5))})
     j_base = baseline["kwh_per_km"]
     return OptimisationResult(

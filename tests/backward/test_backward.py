@@ -58,7 +58,7 @@ def test_wheel_work_equals_kinetic_energy_and_road_load(problem, urban):
     f_road = vehicle.road_load_force_n(t, st_["speed_mps"], st_["grade"])
     moving = ts["speed_mps"] > 0
     work_road = np.sum((f_road * st_["speed_mps"] * st_["dt_s"])[moving.to_numpy()])
-    ke = 0.5 * t.mass_kg * (urban.speed_mps[-1] ** 2 - urban.speed_mps[0] ** 2)
+    ke = 0.5 * t.rotating_mass_factor * t.mass_kg * (urban.speed_mps[-1] ** 2 - urban.speed_mps[0] ** 2)
     delivered = np.sum(ts["wheel_force_delivered_n"] * ts["speed_mps"] * ts["dt_s"])
     unmet = res.summary["unmet_wheel_kwh"] * J_KWH
     assert delivered + unmet == pytest.approx(ke + work_road, rel=1e-9)

@@ -1,0 +1,8 @@
+"""Unit conversions, the only place their factors are written.  SI inside; these at the edges."""
+
+#: Joules per kilowatt-hour. [J/kWh]
+J_PER_KWH = 3.6e6
+#: Metres per second per kilometre per hour. [(m/s)/(km/h)]
+MPS_PER_KMH = 1.0 / 3.6
+#: Radians per second per revolution per minute. [(rad/s)/rpm]
+RAD_S_PER_RPM = 2.0 * 3.141592653589793 / 60.0
