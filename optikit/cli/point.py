@@ -23,6 +23,7 @@ def register(sub) -> None:
 def operating_point(motor, inverter, torque_nm: float, speed_rpm: float) -> dict:
     """Everything about one operating point, numerically (SI inside, report units in names)."""
     from optikit.components import inverter as inverter_c, motor as motor_c
+    from optikit.components.efficiency import drive_efficiencies
 
     w = speed_rpm * 2 * math.pi / 60
     ml = motor_c.losses_w(motor, torque_nm, w)
@@ -30,16 +31,9 @@ def operating_point(motor, inverter, torque_nm: float, speed_rpm: float) -> dict
     p_mech = torque_nm * w
     m_loss = float(ml["total"])
     i_loss = float(il["total"])
-    p_motor_el = p_mech + m_loss
-    p_dc = p_motor_el + i_loss
-    if torque_nm > 0:
-        eta_m = p_mech / p_motor_el
-        eta_i = p_motor_el / p_dc
-        eta_d = p_mech / p_dc
-    elif torque_nm < 0:
-        eta_m = p_motor_el / p_mech if p_mech else float("nan")
-        eta_i = p_dc / p_motor_el if p_motor_el else float("nan")
-        eta_d = p_dc / p_mech if p_mech else float("nan")
+    p_dc = p_mech + m_loss + i_loss
+    if torque_nm != 0 and w > 0:
+        eta_m, eta_i, eta_d = (float(x) for x in drive_efficiencies(p_mech, m_loss, i_loss))
     else:
         eta_m = eta_i = eta_d = float("nan")
     envelope = float(motor_c.max_torque_nm(motor, w))

@@ -10,6 +10,6 @@ Signs: traction force/torque > 0, regeneration < 0; battery power > 0 is
 discharge.
 """
 
-from optikit.components import auxiliaries, battery, brakes, inverter, motor, transmission, vehicle
+from optikit.components import auxiliaries, battery, brakes, efficiency, inverter, motor, transmission, vehicle
 
-__all__ = ["auxiliaries", "battery", "brakes", "inverter", "motor", "transmission", "vehicle"]
+__all__ = ["auxiliaries", "battery", "brakes", "efficiency", "inverter", "motor", "transmission", "vehicle"]

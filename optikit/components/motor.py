@@ -91,10 +91,9 @@ def efficiency(motor, torque_nm, omega_rad_s):
     """
     import numpy as np
 
+    from optikit.components.efficiency import conversion_efficiency
+
     t = np.asarray(torque_nm, dtype=float)
     w = np.asarray(omega_rad_s, dtype=float)
-    p_mech = t * w
     loss = np.asarray(losses_w(motor, t, w)["total"], dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        eta = np.where(t > 0, p_mech / (p_mech + loss), (p_mech + loss) / p_mech)
-    return eta
+    return conversion_efficiency(np.abs(t * w), loss, t > 0)

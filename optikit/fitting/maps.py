@@ -475,8 +475,9 @@ def efficiency_from_losses(power_w, loss_w, motoring):
     For a drive map ``L`` holds the inverter loss too, which makes these the
     products ``η_m η_inv`` of section 3.2.1.
     """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(motoring, power_w / (power_w + loss_w), (power_w - loss_w) / power_w)
+    from optikit.components.efficiency import conversion_efficiency
+
+    return conversion_efficiency(power_w, loss_w, motoring)
 
 
 def _regressor_columns(motor, torque_nm, omega_rad_s) -> np.ndarray:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from optikit.components import inverter as inverter_c, motor as motor_c
+from optikit.components.efficiency import drive_efficiencies
 
 __all__ = ["efficiency_grid", "plot_efficiency_maps"]
 
@@ -29,13 +30,7 @@ def efficiency_grid(motor, inverter, n_speed: int = 121, n_torque: int = 121, ge
     W = N * 2 * math.pi / 60
     ml = motor_c.losses_w(motor, T, W)
     il = inverter_c.losses_w(inverter, motor, ml["current_a"], W, T)
-    p_mech = T * W
-    p_el = p_mech + ml["total"]
-    p_dc = p_el + il["total"]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        eta_m = np.where(T > 0, p_mech / p_el, p_el / p_mech)
-        eta_i = np.where(T > 0, p_el / p_dc, p_dc / p_el)
-        eta_d = np.where(T > 0, p_mech / p_dc, p_dc / p_mech)
+    eta_m, eta_i, eta_d = drive_efficiencies(T * W, ml["total"], il["total"])
     env = np.where(T > 0, motor_c.max_torque_nm(motor, W), motor_c.regen_torque_limit_nm(motor, W))
     outside = np.abs(T) > env + 1e-9
     for a in (eta_m, eta_i, eta_d):

@@ -251,3 +251,14 @@ def test_efficiencies_in_unit_interval(elfa200, skim600, t, n):
     elif p_el + il["total"] < 0:  # generating with net power to the battery
         eta_i = (p_el + il["total"]) / p_el
         assert 0 < eta_m <= 1 and 0 < eta_i <= 1
+
+
+def test_drive_efficiencies_hand_calculation():
+    """Eqs 3.10/3.11 (motor), 4.17/4.18 (inverter) and their product for the drive."""
+    from optikit.components.efficiency import drive_efficiencies
+
+    m, i, d = drive_efficiencies(100e3, 3e3, 1e3)  # motoring
+    assert (m, i, d) == pytest.approx((100 / 103, 103 / 104, 100 / 104))
+    m, i, d = drive_efficiencies(-100e3, 3e3, 1e3)  # generating
+    assert (m, i, d) == pytest.approx((0.97, 96 / 97, 0.96))
+    assert d == pytest.approx(m * i)
