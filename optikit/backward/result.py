@@ -10,6 +10,44 @@ from optikit.units import J_PER_KWH
 
 
 
+def energy_summary(integrals_j: dict, distance_m: float, duration_s: float, usable_energy_kwh: float,
+                   infeasible_steps: int, soc_end: float) -> dict:
+    """The headline figures of a run from the time integrals of the model's power outputs.
+
+    Shared by the backward model and the forward simulator so that both report
+    the same keys computed the same way.
+
+    Parameters
+    ----------
+    integrals_j
+        Time integral of each power output of :data:`optikit.backward.OUTPUTS`
+        (``battery_power_w``, ``loss_<part>_w``, ...). [J]
+    distance_m, duration_s
+        Distance covered and time taken. [m], [s]
+    usable_energy_kwh
+        Battery energy for the range. [kWh]
+    """
+    from optikit.backward.model import LOSS_PARTS
+
+    e_batt = integrals_j["battery_power_w"] / J_PER_KWH
+    dist_km = distance_m / 1000.0
+    kwh_km = e_batt / dist_km if dist_km > 0 else float("nan")
+    return {
+        "energy_kwh": e_batt,
+        "distance_km": dist_km,
+        "duration_s": duration_s,
+        "kwh_per_km": kwh_km,
+        "range_km": usable_energy_kwh / kwh_km if kwh_km > 0 else float("inf"),
+        "regen_kwh": integrals_j["regen_battery_power_w"] / J_PER_KWH,
+        "regen_wheel_kwh": integrals_j["regen_wheel_power_w"] / J_PER_KWH,
+        "traction_wheel_kwh": integrals_j["traction_wheel_power_w"] / J_PER_KWH,
+        "infeasible_steps": int(infeasible_steps),
+        "unmet_wheel_kwh": integrals_j["unmet_wheel_power_w"] / J_PER_KWH,
+        "soc_end": soc_end,
+        "losses_kwh": {k: integrals_j[f"loss_{k}_w"] / J_PER_KWH for k in LOSS_PARTS},
+    }
+
+
 @dataclass(frozen=True, eq=False)
 class BackwardResult:
     """What the backward model computed over one cycle.
@@ -45,31 +83,12 @@ class BackwardResult:
 
     @staticmethod
     def _summary(model, cycle, totals, soc_end, n_infeasible) -> dict:
-        from optikit.backward.model import LOSS_PARTS, OUTPUTS
+        from optikit.backward.model import OUTPUTS
 
-        tot = {n: float(totals[i]) for i, n in enumerate(OUTPUTS)}
         st = cycle.steps()
-        distance_m = float(np.sum(st["speed_mps"] * st["dt_s"]))
-        e_batt = tot["battery_power_w"] / J_PER_KWH
-        losses = {k: tot[f"loss_{k}_w"] / J_PER_KWH for k in LOSS_PARTS}
-        dist_km = distance_m / 1000.0
-        kwh_km = e_batt / dist_km if dist_km > 0 else float("nan")
-        usable = model.problem.battery.usable_energy_kwh
-        summary = {
-            "energy_kwh": e_batt,
-            "distance_km": dist_km,
-            "duration_s": float(np.sum(st["dt_s"])),
-            "kwh_per_km": kwh_km,
-            "range_km": usable / kwh_km if kwh_km > 0 else float("inf"),
-            "regen_kwh": tot["regen_battery_power_w"] / J_PER_KWH,
-            "regen_wheel_kwh": tot["regen_wheel_power_w"] / J_PER_KWH,
-            "traction_wheel_kwh": tot["traction_wheel_power_w"] / J_PER_KWH,
-            "infeasible_steps": int(n_infeasible),
-            "unmet_wheel_kwh": tot["unmet_wheel_power_w"] / J_PER_KWH,
-            "soc_end": soc_end,
-            "losses_kwh": losses,
-        }
-        return summary
+        return energy_summary({n: float(totals[i]) for i, n in enumerate(OUTPUTS)},
+                              float(np.sum(st["speed_mps"] * st["dt_s"])), float(np.sum(st["dt_s"])),
+                              model.problem.battery.usable_energy_kwh, n_infeasible, soc_end)
 
     @classmethod
     def from_totals(cls, model, cycle, totals, soc_end, n_infeasible, p):

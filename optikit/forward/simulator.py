@@ -102,6 +102,7 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
+from optikit.backward.result import energy_summary
 from optikit.backward.model import LOSS_PARTS, OUTPUTS, BackwardModel, jit_available
 from optikit.components import motor as motor_c, transmission, vehicle
 from optikit.config import Problem
@@ -109,7 +110,6 @@ from optikit.controllers import ShiftMap, SplitMap, default_shift_map, shift_dec
 from optikit.errors import ConfigError
 from optikit.forward.driver import DriverSettings, check_loop_stability
 from optikit.nonsmooth import clip, fabs, fmax, where_positive
-from optikit.units import J_PER_KWH
 
 __all__ = ["ForwardModel", "ForwardResult", "simulate", "default_shift_map", "STATE_ROWS", "REF_ROWS", "DRIVER_ROWS",
            "SERIES"]
@@ -680,10 +680,6 @@ class ForwardResult:
         t_end = div if diverged else float(inputs.time_s[-1])
         n_done = int(round((t_end - t0) / inputs.dt_s)) if diverged else inputs.n_steps
         duration = t_end - t0
-        e_batt = S["int_battery_power_w"] / J_PER_KWH
-        dist_km = S["distance_m"] / 1000.0
-        kwh_km = e_batt / dist_km if dist_km > 0 else float("nan")
-        usable = model.problem.battery.usable_energy_kwh
         stretches = None
         ts = None
         if full:
@@ -698,19 +694,10 @@ class ForwardResult:
         else:
             flags = Y[:n_done, 0] > 0.5
         stretches = _stretches(flags, inputs.time_s[:n_done + 1])
+        integrals = {k[len("int_"):]: v for k, v in S.items() if k.startswith("int_")}
         summary = {
-            "energy_kwh": e_batt,
-            "distance_km": dist_km,
-            "duration_s": duration,
-            "kwh_per_km": kwh_km,
-            "range_km": usable / kwh_km if kwh_km > 0 else float("inf"),
-            "regen_kwh": S["int_regen_battery_power_w"] / J_PER_KWH,
-            "regen_wheel_kwh": S["int_regen_wheel_power_w"] / J_PER_KWH,
-            "traction_wheel_kwh": S["int_traction_wheel_power_w"] / J_PER_KWH,
-            "infeasible_steps": int(round(S["limit_steps"])),
-            "unmet_wheel_kwh": S["int_unmet_wheel_power_w"] / J_PER_KWH,
-            "soc_end": S["soc"],
-            "losses_kwh": {k: S[f"int_loss_{k}_w"] / J_PER_KWH for k in LOSS_PARTS},
+            **energy_summary(integrals, S["distance_m"], duration, model.problem.battery.usable_energy_kwh,
+                             int(round(S["limit_steps"])), S["soc"]),
             "speed_error_max_kmh": S["error_max_mps"] * 3.6,
             "speed_error_rms_kmh": math.sqrt(max(S["error_sq_int_m2_s"], 0.0) / duration) * 3.6
             if duration > 0 else 0.0,
