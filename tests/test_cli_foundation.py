@@ -88,7 +88,7 @@ BAD_CYCLES = {
     "missing_speed": ("time_s,grade_pct\n0,0\n1,0\n", "needs exactly one of the columns"),
     "unknown_column": ("time_s,speed_kmh,slope\n0,0,0\n1,1,0\n", "unknown column 'slope'"),
     "time_not_increasing": ("time_s,speed_kmh\n0,0\n1,5\n1,6\n", "row 4, column 'time_s': 1 s does not increase"),
-    "nan": ("time_s,speed_kmh\n0,0\n1,nan\n", "row 3, column 'speed_kmh': nan is not finite"),
+    "nan": ("time_s,speed_kmh\n0,0\n1,nan\n", "row 3, column 'speed_kmh': nan is not a finite number"),
     "negative_speed": ("time_s,speed_kmh\n0,0\n1,-3\n", "row 3, column 'speed_kmh': -3 is negative"),
     "kmh_in_mps": ("time_s,speed_mps\n0,0\n1,50\n2,50\n", "looks like km/h"),
     "kmh_in_mps_fast": ("time_s,speed_mps\n0,0\n1,80\n", "is it km/h in a speed_mps column?"),

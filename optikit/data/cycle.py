@@ -12,16 +12,14 @@ an error, except the informational ``pto_cycle_flag``.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from optikit.errors import CycleError, did_you_mean
-from optikit.io import read_text
+from optikit.errors import CycleError
+from optikit.io import read_numeric_csv
 
 __all__ = ["Cycle", "read_time_csv", "read_csv_table", "SPEED_MAX_MPS", "GRADE_MAX"]
 
@@ -138,52 +136,9 @@ class Cycle:
 def read_csv_table(path: str | Path, allowed: tuple[str, ...]) -> tuple[list[str], np.ndarray, str]:
     """Read a numeric CSV with a one-line header into (columns, array, label).
 
-    Checks, each raising :class:`CycleError` with the file and row: the file
-    exists and is a file, is UTF-8 (a BOM is accepted), has a header and at least
-    one data row, every row has as many fields as the header, every value is a
-    finite number, no column is unknown or duplicated.
+    The checks of :func:`optikit.io.read_numeric_csv`, raising :class:`CycleError`.
     """
-    text, label = read_text(path, CycleError, "a CSV file")
-    if not text.strip():
-        raise CycleError("file is empty", label)
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise CycleError("file holds only comments, no header", label)
-    header_line = lines[0]
-    if "," not in header_line and (";" in header_line or "\t" in header_line):
-        raise CycleError("wrong delimiter: columns must be separated by ',' (found ';' or tab)", label)
-    reader = csv.reader(io.StringIO("\n".join(lines)))
-    rows = list(reader)
-    header = [h.strip() for h in rows[0]]
-    seen = set()
-    for h in header:
-        if h in seen:
-            raise CycleError(f"duplicate column '{h}'", label)
-        seen.add(h)
-        if h not in allowed:
-            raise CycleError(
-                f"unknown column '{h}'{did_you_mean(h, allowed)}; allowed: {', '.join(allowed)}", label
-            )
-    data_rows = rows[1:]
-    if not data_rows:
-        raise CycleError("header only, no data rows", label)
-    out = np.empty((len(data_rows), len(header)))
-    for i, row in enumerate(data_rows):
-        lineno = i + 2
-        if len(row) != len(header):
-            raise CycleError(
-                f"row {lineno}: {len(row)} fields, expected {len(header)} (truncated line or wrong delimiter?)",
-                label,
-            )
-        for j, cell in enumerate(row):
-            try:
-                val = float(cell)
-            except ValueError:
-                raise CycleError(f"row {lineno}, column '{header[j]}': '{cell.strip()}' is not a number", label) from None
-            if not math.isfinite(val):
-                raise CycleError(f"row {lineno}, column '{header[j]}': {cell.strip()} is not finite", label)
-            out[i, j] = val
-    return header, out, label
+    return read_numeric_csv(path, allowed, CycleError)
 
 
 def _check_grade(grade: np.ndarray, header_name: str, label: str, row_offset: int = 2) -> None:

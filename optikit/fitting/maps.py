@@ -38,14 +38,13 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from optikit.io import read_text
+from optikit.io import read_numeric_csv
 
 from optikit.errors import MapError, did_you_mean
 
@@ -164,53 +163,12 @@ class EfficiencyMap:
 def _read_table(path, allowed: tuple[str, ...], required: tuple[str, ...], blank_ok: tuple[str, ...] = ()):
     """Read a numeric CSV: (columns dict, row numbers, label).
 
-    The checks of :func:`optikit.data.cycle.read_csv_table`, raising
-    :class:`MapError`, except that the columns in ``blank_ok`` may hold blank
-    cells (read as NaN; they are informational and never used).
+    :func:`optikit.io.read_numeric_csv` raising :class:`MapError`; the columns in
+    ``blank_ok`` may hold blank cells (read as NaN; informational, never used).
     """
-    text, label = read_text(path, MapError, "a CSV file")
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise MapError("file is empty", label)
-    if "," not in lines[0] and (";" in lines[0] or "\t" in lines[0]):
-        raise MapError("wrong delimiter: columns must be separated by ',' (found ';' or tab)", label)
-    rows = list(csv.reader(io.StringIO("\n".join(lines))))
-    header = [h.strip() for h in rows[0]]
-    seen: set[str] = set()
-    for h in header:
-        if h in seen:
-            raise MapError(f"duplicate column '{h}'", label)
-        seen.add(h)
-        if h not in allowed:
-            raise MapError(f"unknown column '{h}'{did_you_mean(h, allowed)}; allowed: {', '.join(allowed)}", label)
-    missing = [c for c in required if c not in seen]
-    if missing:
-        raise MapError(f"missing column(s) {', '.join(repr(c) for c in missing)}; required: {', '.join(required)}",
-                       label)
-    data_rows = rows[1:]
-    if not data_rows:
-        raise MapError("header only, no data rows", label)
-    out = np.empty((len(data_rows), len(header)))
-    for i, row in enumerate(data_rows):
-        lineno = i + 2
-        if len(row) != len(header):
-            raise MapError(
-                f"row {lineno}: {len(row)} fields, expected {len(header)} (truncated line or wrong delimiter?)", label
-            )
-        for j, cell in enumerate(row):
-            name = header[j]
-            if not cell.strip() and name in blank_ok:
-                out[i, j] = math.nan
-                continue
-            try:
-                val = float(cell)
-            except ValueError:
-                raise MapError(f"row {lineno}, column '{name}': '{cell.strip()}' is not a number", label) from None
-            if not math.isfinite(val):
-                raise MapError(f"row {lineno}, column '{name}': {cell.strip()} is not a finite number", label)
-            out[i, j] = val
+    header, out, label = read_numeric_csv(path, allowed, MapError, required=required, blank_ok=blank_ok)
     cols = {h: out[:, j] for j, h in enumerate(header)}
-    return cols, np.arange(2, len(data_rows) + 2), label
+    return cols, np.arange(2, out.shape[0] + 2), label
 
 
 def _header(path) -> list[str]:

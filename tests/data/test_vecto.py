@@ -194,7 +194,7 @@ def test_custom_a_max_and_brake(tmp_path):
         (["0,50,0,0", "100,50,0,-1", "200,0,0,0"], HEADER, r"row 3, column 'stop_s': -1 is negative"),
         (["0,50,0,0", "100,250,0,0", "200,0,0,0"], HEADER, r"row 3, column 'target_speed_kmh': 250 exceeds"),
         (["0,50,0,0", "100,50,45,0", "200,0,0,0"], HEADER, r"row 3, column 'grade_pct': 45 is outside the allowed ±40 %"),
-        (["0,50,0,0", "100,nan,0,0", "200,0,0,0"], HEADER, r"row 3, column 'target_speed_kmh': nan is not finite"),
+        (["0,50,0,0", "100,nan,0,0", "200,0,0,0"], HEADER, r"row 3, column 'target_speed_kmh': nan is not a finite number"),
         (["0,50,0,0", "100,fast,0,0", "200,0,0,0"], HEADER, r"row 3, column 'target_speed_kmh': 'fast' is not a number"),
         (["0,50,0", "200,0,0"], "distance_m,target_speed_kmh,grade_pct", r"missing column 'stop_s'"),
         (["0,50,0,0", "200,0,0,0"], "distance_m,target_speed_kmh,grade_pc,stop_s", r"unknown column 'grade_pc' \(did you mean 'grade_pct'\?\)"),

@@ -5,7 +5,6 @@ keeping the last iterate, and the CLI exits 1 without printing an optimum."""
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from optikit.cli import main
 from optikit.config import problem_from_dict
