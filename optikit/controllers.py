@@ -127,6 +127,44 @@ def shift_decision(gear, time_in_gear_s, speed_mps, upshift_mps, downshift_mps, 
     return gear + up - down, up + down
 
 
+def gear_sequences(speed_mps, dt_s, upshift_mps, downshift_mps, min_time_in_gear_s, gear0: int = 0) -> np.ndarray:
+    """Gears over a cycle of one or many shift maps, by :func:`shift_decision` step after step.
+
+    The one loop over steps of the shift rule (numpy has no scan; each decision
+    depends on the previous gear): :meth:`ShiftMap.gear_sequence` runs it for
+    one map, the two-speed study for many candidate maps at once.
+
+    Parameters
+    ----------
+    speed_mps
+        Speed at each of the N steps. [m/s]
+    dt_s
+        Step lengths (or one for all). [s]
+    upshift_mps, downshift_mps
+        Thresholds at each step, shape (M, N): one row per map. [m/s]
+    min_time_in_gear_s
+        A number or one per map. [s]
+
+    Returns
+    -------
+    int8 array (M, N) of gears.
+    """
+    v = np.asarray(speed_mps, dtype=float)
+    U = np.atleast_2d(np.asarray(upshift_mps, dtype=float))
+    D = np.atleast_2d(np.asarray(downshift_mps, dtype=float))
+    M = U.shape[0]
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=float), v.shape)
+    g = np.full(M, float(gear0))
+    t_in = np.full(M, np.inf)
+    t_min = np.broadcast_to(np.asarray(min_time_in_gear_s, dtype=float), (M,))
+    out = np.empty((M, v.size), dtype=np.int8)
+    for k in range(v.size):
+        g, shifted = shift_decision(g, t_in, v[k], U[:, k], D[:, k], t_min)
+        t_in = np.where(shifted > 0.5, 0.0, t_in) + dt[k]
+        out[:, k] = g
+    return out
+
+
 @dataclass(frozen=True)
 class ShiftMap:
     """Two-gear shift map.
@@ -261,17 +299,7 @@ class ShiftMap:
         v = np.asarray(speed_mps, dtype=float)
         up, dn = self.thresholds(accel_mps2)
         up, dn = np.broadcast_to(up, v.shape), np.broadcast_to(dn, v.shape)
-        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), v.shape)
-        gears = np.empty(v.size, dtype=np.int8)
-        g, t_in = float(gear0), math.inf
-        t_min = self.min_time_in_gear_s
-        for k in range(v.size):
-            g_new, shifted = shift_decision(g, t_in, float(v[k]), float(up[k]), float(dn[k]), t_min)
-            g = float(g_new)
-            t_in = 0.0 if float(shifted) > 0.5 else t_in
-            gears[k] = int(round(g))
-            t_in += dt[k]
-        return gears
+        return gear_sequences(v, dt_s, up[None, :], dn[None, :], self.min_time_in_gear_s, gear0)[0]
 
     @classmethod
     def from_dict(cls, data: dict, source: str | None = None) -> "ShiftMap":

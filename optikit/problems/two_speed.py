@@ -107,7 +107,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from optikit.config import Problem
-from optikit.controllers import ShiftMap, pwl_weights, shift_decision
+from optikit.controllers import ShiftMap, gear_sequences, pwl_weights
 from optikit.errors import ConfigError
 from optikit.problems.common import (J_PER_KWH, UNMEETABLE_CHOICES, OptimisationResult, RatioEvaluator,
                                      Requirements, check_study_keys, evaluate_design, requirement_margins,
@@ -449,8 +449,8 @@ def simulate_maps(speed_mps, accel_mps2, dt_s, up_mps: np.ndarray, down_mps: np.
                   min_time_in_gear_s, gear0: int = 0) -> np.ndarray:
     """Gears of many candidate shift maps over one cycle, by the shift map's own rule.
 
-    The loop of :meth:`ShiftMap.gear_sequence <optikit.controllers.ShiftMap.gear_sequence>`
-    with :func:`~optikit.controllers.shift_decision` on arrays: one row per
+    :func:`~optikit.controllers.gear_sequences` (the loop of
+    :meth:`ShiftMap.gear_sequence <optikit.controllers.ShiftMap.gear_sequence>`): one row per
     candidate map (``up_mps``, ``down_mps``: M × n_breakpoints thresholds;
     ``min_time_in_gear_s`` a number or one per candidate).
 
@@ -463,17 +463,7 @@ def simulate_maps(speed_mps, accel_mps2, dt_s, up_mps: np.ndarray, down_mps: np.
     Wb = np.broadcast_to(Wb, (len(breakpoints), v.size))
     U = np.atleast_2d(up_mps) @ Wb  # (M, N)
     D = np.atleast_2d(down_mps) @ Wb
-    M = U.shape[0]
-    dt = np.broadcast_to(np.asarray(dt_s, dtype=float), v.shape)
-    g = np.full(M, float(gear0))
-    t_in = np.full(M, np.inf)
-    t_min = np.broadcast_to(np.asarray(min_time_in_gear_s, dtype=float), (M,))
-    out = np.empty((M, v.size), dtype=np.int8)
-    for k in range(v.size):
-        g, shifted = shift_decision(g, t_in, v[k], U[:, k], D[:, k], t_min)
-        t_in = np.where(shifted > 0.5, 0.0, t_in) + dt[k]
-        out[:, k] = g
-    return out
+    return gear_sequences(v, dt_s, U, D, min_time_in_gear_s, gear0)
 
 
 def map_objective(costs: TwoSpeedCosts, r1: float, r2: float, gears_by_cycle: list[np.ndarray]) -> np.ndarray:
