@@ -21,8 +21,18 @@ is timed.  The Pareto front (12 designs) is then computed and drawn, and each de
 (:func:`optikit.forward.validate.validate`).  The last line is ``ratio: N.Nx``: the smallest grid time /
 co-design time of the table.
 
-Usage: ``python benchmarks/bench_co_design.py [--quick] [--out FOLDER]`` (``--quick``: 600 s cycle heads
-and coarser grids, a smoke run).
+``--vecto`` runs the same comparison on VECTO's generic E2 instead (problems/co_design_vecto_e2.toml: the
+map-based driveline, the map battery, the job's two gear ratios fixed; the whole urban-delivery mission, 100 km,
+23 382 steps), in two settings of the gear sequence: the job's own (VECTO's shift rule run once for the job's
+motors and mass, ``gear_sequence = "problem"``) and the rule re-run at the design (``"design"``: a fixed point
+in the convex solve, and at every exact evaluation, grid points included), each with and without the exact
+polish.  Its grid is two-level over (s, E): the box coarsely (0.1 × 20 kWh over s 0.5-2.0, E 100-600 kWh),
+then finely around the coarse best (0.005 × 1 kWh over ±0.1 × ±20 kWh).  The E2's optimum lies on the
+traction envelope (the smallest motor that follows the mission's full-load steps at the design's mass), so
+the grid's best is up to one s step above it: the fine step matters.
+
+Usage: ``python benchmarks/bench_co_design.py [--quick] [--vecto] [--out FOLDER]`` (``--quick``: 600 s cycle
+heads and coarser grids, a smoke run).
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ import time
 
 import numpy as np
 
-from optikit.backward.api import load_problem_cycle
+from optikit.backward.api import load_problem_cycle, simulate
 from optikit.config import load_problem
 from optikit.forward.validate import validate
 from optikit.results.figures_co_design import plot_pareto
@@ -88,11 +98,90 @@ def _case(name, pr, cycles, st, quick):
     return row
 
 
+def _vecto_grid(pr, cycles, st, quick):
+    """The E2's two-level (s, E) grid: coarse over the box, fine around the coarse best."""
+    coarse = ex.exact_grid(pr, cycles, np.arange(st.scale_min, st.scale_max + 1e-9, 0.1 if not quick else 0.25),
+                           np.arange(100.0, 600.0 + 1e-9, 20.0 if not quick else 50.0), st)
+    b = coarse.best
+    ds, de = (0.005, 1.0) if not quick else (0.02, 4.0)
+    fine = ex.exact_grid(pr, cycles, np.arange(max(st.scale_min, b["scale"] - 0.1), min(st.scale_max, b["scale"] + 0.1)
+                                               + 1e-9, ds),
+                         np.arange(max(st.battery_min_kwh, b["battery_kwh"] - 20.0), b["battery_kwh"] + 20.0 + 1e-9, de),
+                         st)
+    best = min((coarse.best, fine.best), key=lambda q: q["kwh_per_km"])
+    return best, coarse.n_evaluations + fine.n_evaluations, coarse.wall_time_s + fine.wall_time_s
+
+
+def _vecto_main(args) -> None:
+    """The E2 table (``--vecto``)."""
+    pr = load_problem(os.path.join(HERE, "..", "problems", "co_design_vecto_e2.toml"))
+    print(f"load average: {os.getloadavg()[0]:.1f} (the machine is shared); problem {pr.source}")
+    cyc = load_problem_cycle(pr, "vecto_urban_delivery")
+    if args.quick:
+        cyc = cyc.head(600.0)
+    cycles = [WeightedCycle(cyc, 1.0)]
+    st = cd.settings_from_problem(pr)
+    modes = {"job's sequence": dataclasses.replace(st, gear_sequence="problem"), "rule at the design": st}
+    for m in modes.values():  # build the model's step, the kernel and the controllers before timing
+        ex.exact_grid(pr, cycles, [1.0], [250.0], m)
+        cd.build_model(pr, cycles, m)
+    grids = {}
+    for name, m in modes.items():
+        t0 = time.perf_counter()
+        grids[name] = _vecto_grid(pr, cycles, m, args.quick) + (time.perf_counter() - t0,)
+    rows = []
+    for name, m in modes.items():
+        for polish in (True, False):
+            s_case = dataclasses.replace(m, exact_polish=polish)
+            t0 = time.perf_counter()
+            r = cd.solve_co_design(pr, cycles, s_case)
+            t_cd = time.perf_counter() - t0
+            best, n_grid, _, t_grid = grids[name]
+            jg = best["kwh_per_km"]
+            rows.append({"case": f"{name}, {'polished' if polish else 'convex optimum'}", "r": r, "t_cd": t_cd,
+                         "j_grid": jg, "n_grid": n_grid, "t_grid": t_grid, "best": best,
+                         "gap_convex": 100 * (r.exact.kwh_per_km / jg - 1), "gap_final": 100 * (r.kwh_per_km / jg - 1)})
+    model, _ = cd.build_model(pr, cycles, st)
+    model.build(ex.problem_ratios(pr))
+    rep = model.fit_report
+    print(f"E2 urban delivery: {model.n} steps, {model.step_classes['rows']} program rows; fits over each row's "
+          f"reach: motor map worst {rep['motor_worst_error_w']:.0f} W ({100 * rep['motor_worst_error_rel']:.2f} % of "
+          f"the row's loss; mean {rep['motor_mean_error_w']:.0f} W), drivetrain worst {rep['chain_worst_error_nm']:.2f} "
+          f"N·m ({100 * rep['chain_worst_error_rel']:.2f} %), battery loss k P² worst "
+          f"{rep['battery_worst_error_w'] / 1000:.2f} kW ({100 * rep['battery_worst_error_rel']:.1f} % of the largest, "
+          f"over the SoC window)")
+    print(f"{'case':40s} {'co-design s':>11s} {'SOCPs':>5s} {'J convex':>9s} {'J cvx@exact':>11s} {'J final':>9s} "
+          f"{'J grid':>9s} {'grid pts':>8s} {'grid s':>8s} {'gap cvx %':>9s} {'gap fin %':>9s} {'model %':>7s} "
+          f"{'ratio':>6s}")
+    for q in rows:
+        r = q["r"]
+        print(f"{q['case']:40s} {q['t_cd']:11.2f} {r.solves:5d} {r.convex_kwh_per_km:9.5f} {r.exact.kwh_per_km:11.5f} "
+              f"{r.kwh_per_km:9.5f} {q['j_grid']:9.5f} {q['n_grid']:8d} {q['t_grid']:8.1f} {q['gap_convex']:+9.3f} "
+              f"{q['gap_final']:+9.3f} {r.model_gap_pct:7.2f} {q['t_grid'] / q['t_cd']:5.1f}x")
+    law = ex.mass_law(pr, st)
+    for q in rows:
+        r, b, f = q["r"], q["best"], q["r"].final
+        pr_d = ex.design_problem(pr, f.battery_kwh, law)
+        sim = simulate(pr_d, cyc, params=ex.design_params(pr_d, f.scale, f.battery_kwh, f.ratios, law))
+        seq = "; ".join(f"s {h['scale']:.4f} E {h['battery_kwh']:.1f} J {h['convex_kwh_per_km']:.5f} "
+                        f"({h['gear_changes']} gear changes)" for h in r.gear_sequence_history)
+        print(f"  {q['case']}: convex s = {r.design.scale:.4f}, E = {r.design.battery_kwh:.1f} kWh (duality gap "
+              f"{r.duality_gap:.1e}); final s = {f.scale:.4f}, E = {f.battery_kwh:.1f} kWh; grid s = {b['scale']:.4f}, "
+              f"E = {b['battery_kwh']:.1f} kWh; simulate() at the final design (VECTO's rule at it): "
+              f"{sim.kwh_per_km:.5f} kWh/km{'; rounds: ' + seq if seq else ''}")
+    print(f"ratio: {min(q['t_grid'] / q['t_cd'] for q in rows if q['gap_final'] <= 0.2):.1f}x "
+          f"(the smallest over the cases within 0.2 % of their grid's best)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="600 s heads and coarse grids (a smoke run)")
+    ap.add_argument("--vecto", action="store_true", help="VECTO's generic E2 (map-based driveline) instead")
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench_co_design"))
     args = ap.parse_args()
+    if args.vecto:
+        _vecto_main(args)
+        return
     pr = load_problem(os.path.join(HERE, "..", "problems", "co_design.toml"))
     print(f"load average: {os.getloadavg()[0]:.1f} (the machine is shared); problem {pr.source}")
     head = 600.0 if args.quick else None

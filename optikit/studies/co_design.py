@@ -34,6 +34,10 @@ Discharge above ``C_dis E`` is infeasible; charge above ``C_ch E`` goes to
 the friction brakes (in both models).
 """
 
+# Size: about 600 lines, at the 600 of the style guide: the study's settings, the convex model's set-up for both truck
+# kinds, the outer ratio search, the gear-sequence fixed point (a VECTO shift rule reads the design), the Pareto
+# sweep and the study protocol; the program, its losses, the exact model and the results are their own modules.
+
 from __future__ import annotations
 
 import dataclasses
@@ -59,6 +63,7 @@ from optikit.studies.co_design_exact import (Design, objective_weights, problem_
 from optikit.studies.co_design_losses import fit_switching_loss
 from optikit.studies.co_design_results import CoDesignResult, ParetoPoint, ParetoResult
 from optikit.studies.convex_model import ConvexModel, ConvexSolution, CycleSteps, DesignSpace
+from optikit.studies.co_design_map import build_map_model
 from optikit.studies.base import ReplayRun, Solution
 
 __all__ = ["CoDesignSettings", "settings_from_problem", "Design", "CoDesignResult", "ParetoPoint", "ParetoResult",
@@ -145,6 +150,13 @@ class CoDesignSettings:
                                     "and discharge limits.")
     exact_polish: bool = _setting(True, "Follow each convex optimum by an exact compass search in (s, E[, ratios]) "
                                   "(the braking relaxation is not the serial rule).")
+    gear_sequence: str = _setting(
+        "design", "Where the problem's shift rule reads the design (VECTO's AMT rule: the motors' count, the mass): "
+        "'design' re-runs it at each convex optimum and solves again (gear_sequence_rounds), and at every exact "
+        "evaluation; 'problem' keeps the sequence of the problem's own design.  No effect on shift maps (they read "
+        "the speed only).", choices=("design", "problem"))
+    gear_sequence_rounds: int = _setting(4, "Most convex solves of the gear-sequence fixed point ('design').", "-",
+                                         1, 20)
 
     def validate(self, source=None):
         for lo, hi in (("scale_min", "scale_max"), ("battery_min_kwh", "battery_max_kwh")):
@@ -188,17 +200,19 @@ def settings_from_problem(problem: Problem, **overrides) -> CoDesignSettings:
 # Building the convex model
 # ----------------------------------------------------------------------------------------------------------
 
-def cycle_steps(problem: Problem, cycles) -> list[CycleSteps]:
-    """The cycle set as :class:`CycleSteps` (the exact model's step data and its controllers' gears)."""
+def cycle_steps(problem: Problem, cycles, params: dict | None = None) -> list[CycleSteps]:
+    """The cycle set as :class:`CycleSteps` (the exact model's step data and its controllers' gears, the
+    controllers run at the model parameters ``params``, default the problem's)."""
     model = BackwardModel(problem)
     out = []
     for wc in resolve_cycles(problem, cycles):
         data = model.cycle_data(wc.cycle)
-        ctrl = controls_for(model, wc.cycle)
+        ctrl = controls_for(model, wc.cycle, params=params)
         row = {n: data[i] for i, n in enumerate(DATA_ROWS)}
         regen = ctrl[CTRL_ROWS.index("regen_enable")] if "regen_enable" in CTRL_ROWS else np.ones(data.shape[1])
+        off = ctrl[CTRL_ROWS.index("motor_off")] if "motor_off" in CTRL_ROWS else None
         out.append(CycleSteps(wc.name, wc.weight, row["speed_mps"], row["accel_mps2"], row["grade"], row["dt_s"],
-                              row["moving"], ctrl[CTRL_ROWS.index("gear")].astype(int), regen))
+                              row["moving"], ctrl[CTRL_ROWS.index("gear")].astype(int), regen, off))
     return out
 
 
@@ -230,11 +244,25 @@ def _axle_list(problem: Problem):
     return axles
 
 
-def build_model(problem: Problem, cycles, settings: CoDesignSettings) -> tuple[ConvexModel, list]:
-    """The convex model of the problem over the cycle set, and its switching fits (one per axle)."""
+def build_model(problem: Problem, cycles, settings: CoDesignSettings, *,
+                design: Design | None = None) -> tuple[ConvexModel, list]:
+    """The convex model of the problem over the cycle set, and its switching fits (one per axle).
+
+    ``design``: the gear sequence is the problem's shift rule run at that design (where the rule reads it,
+    :func:`~optikit.studies.co_design_exact.rule_reads_design`), else at the problem's own.
+    """
     wcs = resolve_cycles(problem, cycles)
-    steps = cycle_steps(problem, wcs)
+    params = None
+    if design is not None and exact.rule_reads_design(problem, settings):
+        law = exact.mass_law(problem, settings)
+        pr_d = exact.design_problem(problem, design.battery_kwh, law)
+        params = exact.design_params(pr_d, design.scale, design.battery_kwh, design.ratios, law)
+    steps = cycle_steps(problem, wcs, params)
     space = design_space(problem, settings)
+    if getattr(problem, "vecto", None) is not None:  # a map-based driveline and battery (a VECTO job)
+        model = build_map_model(problem, steps, space, settings.scale_max)
+        model.weighted_cycles = wcs
+        return model, []
     axles, fits = [], []
     for motor, inverter, ratio_of in _axle_list(problem):
         fit = fit_switching_loss(inverter, motor, motor.max_current_a, motor.max_current_a * settings.scale_max)
@@ -399,8 +427,12 @@ def solve_co_design(problem: Problem, cycles=None, settings: CoDesignSettings | 
         _explain_failure(res, model, search, st)
         res.wall_time_s = time.perf_counter() - t0
         return res
-    res.duality_gap, res.objective = sol.duality_gap, sol.objective
     law = exact.mass_law(problem, st)
+    if exact.rule_reads_design(problem, st):  # the gear sequence of the optimum's own design: a fixed point
+        model, ratios, sol = _gear_sequence_fixed_point(problem, cycles, st, model, search, ratios, sol, law,
+                                                        res, bracket)
+        res.solve_time_s, res.solves = search.solve_time_s, res.solves + len(res.gear_sequence_history) - 1
+    res.duality_gap, res.objective = sol.duality_gap, sol.objective
     res.design = exact.make_design(problem, sol.scale, sol.battery_kwh, ratios, st, law)
     res.convex_kwh_per_km, res.convex_per_cycle_kwh_per_km = sol.kwh_per_km, sol.per_cycle_kwh_per_km
     t1 = time.perf_counter()
@@ -422,6 +454,42 @@ def solve_co_design(problem: Problem, cycles=None, settings: CoDesignSettings | 
     res.exact_time_s = time.perf_counter() - t1
     res.wall_time_s = time.perf_counter() - t0
     return res
+
+
+def _gear_sequence_fixed_point(problem, cycles, st, model, search, ratios, sol, law, res, bracket):
+    """Re-run the shift rule at the convex optimum and solve again, until the sequence repeats or the design
+    stops moving (``gear_sequence_rounds`` solves at most); the last solved round is kept.
+
+    Returns (model, ratios, solution) of the last round; ``res.gear_sequence_history`` gets one row per
+    round (the design, the convex energy, the sequence's gear changes).
+    """
+    def shifts(m):
+        g = m.steps["gear"]
+        return int(np.count_nonzero(np.diff(g)))
+
+    seen = [model.steps["gear"].copy()]
+    res.gear_sequence_history = [{"round": 0, "scale": sol.scale, "battery_kwh": sol.battery_kwh,
+                                  "convex_kwh_per_km": sol.kwh_per_km, "gear_changes": shifts(model)}]
+    for rnd in range(1, st.gear_sequence_rounds):
+        d = exact.make_design(problem, sol.scale, sol.battery_kwh, ratios, st, law)
+        new_model, _ = build_model(problem, cycles, st, design=d)
+        new_model.weighted_cycles = model.weighted_cycles
+        if any(g.shape == new_model.steps["gear"].shape and np.array_equal(g, new_model.steps["gear"])
+               for g in seen):
+            break  # the rule at this design gives a sequence already solved: the fixed point (or its cycle)
+        seen.append(new_model.steps["gear"].copy())
+        s2 = _Search(new_model, st, search.weights)
+        r2, sol2 = s2.run(ratios, ratio_box(problem, new_model, st.scale_max), bracket)
+        search.solve_time_s += s2.solve_time_s
+        if not sol2.status.startswith("optimal"):
+            break
+        moved = abs(sol2.scale - sol.scale) + abs(sol2.battery_kwh - sol.battery_kwh) / max(sol.battery_kwh, 1.0)
+        model, ratios, sol = new_model, r2, sol2
+        res.gear_sequence_history.append({"round": rnd, "scale": sol.scale, "battery_kwh": sol.battery_kwh,
+                                          "convex_kwh_per_km": sol.kwh_per_km, "gear_changes": shifts(model)})
+        if moved < 1e-4:
+            break
+    return model, ratios, sol
 
 
 def _explain_failure(res: CoDesignResult, model: ConvexModel, search: _Search, st: CoDesignSettings) -> None:
@@ -489,10 +557,6 @@ def pareto_front(problem: Problem, cycles=None, settings: CoDesignSettings | Non
     points.append(ParetoPoint(1.0, last))
     return ParetoResult(points, time.perf_counter() - t0, j0, c0, st)
 
-
-# ----------------------------------------------------------------------------------------------------------
-# Figure (plots never solve)
-# ----------------------------------------------------------------------------------------------------------
 
 # ----------------------------------------------------------------------------------------------------------
 # The study (optikit.studies.base protocol): optikit optimise runs it like every other kind

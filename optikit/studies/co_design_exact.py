@@ -19,8 +19,8 @@ energy figures clip the exact trace so (``kwh_per_km``), and the backward
 model's own figure is kept (``model_kwh_per_km``).
 
 :func:`exact_grid` evaluates the exact model over a grid of ``(s, E)`` (each
-grid point a full cycle run, SoC carried, many designs per mapped CasADi
-call): it is the reference the convex optimum is checked against.
+grid point a full cycle run through the backward model's compiled kernel,
+SoC carried): it is the reference the convex optimum is checked against.
 """
 
 from __future__ import annotations
@@ -29,10 +29,10 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 
-import casadi as ca
 import numpy as np
 
 from optikit.backward.api import controls_for
+from optikit.controllers import problem_controllers
 from optikit.backward.model import CTRL_ROWS, DATA_ROWS, OUTPUTS, BackwardModel
 from optikit.config import Problem
 from optikit.errors import ConfigError
@@ -40,7 +40,7 @@ from optikit.studies.cycles import resolve_cycles
 from optikit.studies.requirements import Requirements, requirement_margins
 from optikit.units import J_PER_KWH
 
-__all__ = ["ExactBatch", "polish", "Design", "rear_ratios", "ratio_keys", "problem_ratios", "requirement_function", "objective_weights",
+__all__ = ["rule_reads_design", "ExactBatch", "polish", "Design", "rear_ratios", "ratio_keys", "problem_ratios", "requirement_function", "objective_weights",
            "requirement_ok", "MassLaw", "mass_law", "design_problem", "design_params", "make_design", "ExactEvaluation",
            "exact_evaluate", "resize_battery", "GridResult", "exact_grid"]
 
@@ -114,6 +114,14 @@ def requirement_function(problem: Problem, req: Requirements):
         return out
 
     return fn
+
+
+def rule_reads_design(problem: Problem, settings) -> bool:
+    """True when the gear sequence is to follow the design: ``gear_sequence = "design"`` and the problem's
+    shift rule reads the powertrain (a VECTO truck without a ``[shift_map]``: VECTO's AMT rule sees the
+    motors' count and the vehicle's mass).  The thesis truck's shift maps read the speed only."""
+    return (getattr(settings, "gear_sequence", "problem") == "design" and getattr(problem, "vecto", None) is not None
+            and problem_controllers(problem)["shift_map"] is None)
 
 
 def objective_weights(settings, kind: str) -> tuple[float, float]:
@@ -268,7 +276,8 @@ def exact_evaluate(problem: Problem, cycles, design, settings, *, torques: dict 
     """Run the exact backward model at ``design`` over the cycle set (SoC carried, the blending rule applied).
 
     ``torques`` (the convex optimum's per-step torques by axle) set the dual layout's split; ``steps``
-    (the convex model's :class:`CycleSteps`) locate each cycle's steps in them.
+    (the convex model's :class:`CycleSteps`) locate each cycle's steps in them.  The gear sequence is the
+    problem's shift rule at the problem's own design, or at ``design`` (:func:`rule_reads_design`).
     """
     t0 = time.perf_counter()
     law = mass_law(problem, settings)
@@ -279,8 +288,9 @@ def exact_evaluate(problem: Problem, cycles, design, settings, *, torques: dict 
     per, j, j_model, n_inf, pmax, pmin = [], 0.0, 0.0, 0, -np.inf, np.inf
     cap_w = -settings.c_rate_charge_per_h * design.battery_kwh * 1000.0
     bounds = np.cumsum([0] + [c.n_steps for c in steps]) if steps else None
+    per_design = rule_reads_design(problem, settings)
     for i, wc in enumerate(wcs):
-        ctrl = controls_for(model, wc.cycle)
+        ctrl = controls_for(model, wc.cycle, params=params if per_design else None)
         if model.dual and torques is not None and bounds is not None:
             ctrl = _split_controls(ctrl, torques, bounds[i], bounds[i + 1])
         r = model.evaluate(wc.cycle, params=params, ctrl=ctrl)
@@ -365,24 +375,14 @@ class GridResult:
     wall_time_s: float
 
 
-def _summary_function(model: BackwardModel, n_steps: int, k: int) -> ca.Function:
-    """The cycle run reduced to (battery energy [J] with the charge power clipped at ``cap`` [W], largest battery
-    power [W], infeasible steps), mapped over ``k`` designs (parameters and caps)."""
-    f = model.cycle_function(n_steps)
-    x0, data, ctrl, p = f.mx_in()
-    cap = ca.MX.sym("cap")
-    y, _, _ = f(x0, data, ctrl, p)
-    dt = data[DATA_ROWS.index("dt_s"), :]
-    energy = ca.mtimes(ca.fmax(y[_I_P, :], cap), dt.T)
-    g = ca.Function("summary", [x0, data, ctrl, p, cap], [energy, ca.mmax(y[_I_P, :]), ca.sum2(y[_I_INF, :] > 0.5)])
-    return g.map("designs", "serial", k, [0, 1, 2], [])
-
-
 class ExactBatch:
-    """The exact backward model for many designs ``(s, E, ratios)`` at once (one mapped call per cycle).
+    """The exact backward model for many designs ``(s, E, ratios)``, one compiled kernel run each.
 
     Returns per design the energy per km (charge clipped at ``C_ch E``), the component cost and feasibility
     (no step beyond an envelope, the requirements, the range and the discharge limit).  Counts the designs.
+    Each design is one run of the backward model's compiled kernel (:mod:`optikit.backward.kernel`) with its
+    step outputs (the charge clipping and the largest power need them); the gear sequence is the problem's
+    shift rule at the problem's own design, or at each design (:func:`rule_reads_design`).
     """
 
     def __init__(self, problem: Problem, cycles, settings):
@@ -391,9 +391,9 @@ class ExactBatch:
         self.wcs = resolve_cycles(problem, cycles)
         base = BackwardModel(problem)
         self.one_model = "usable_energy_j" in base.param_index  # the battery size is a model parameter
+        self.per_design = rule_reads_design(problem, settings)  # the shift rule run at every design
         self.n_evaluations = 0
         self._models: dict = {}
-        self._funcs: dict = {}
 
     def _model(self, battery_kwh: float):
         key = None if self.one_model else round(float(battery_kwh), 9)
@@ -416,17 +416,20 @@ class ExactBatch:
         for idx in groups.values():
             model, preps = self._model(designs[idx[0]][1])
             P = np.array([model.parameter_vector(design_params(model.problem, *designs[q][:2], designs[q][2],
-                                                               self.law, model)) for q in idx]).T
-            cap = ca.DM([[-st.c_rate_charge_per_h * designs[q][1] * 1000.0 for q in idx]])
+                                                               self.law, model)) for q in idx])
+            caps = [-st.c_rate_charge_per_h * designs[q][1] * 1000.0 for q in idx]
+            x0 = model.initial_state()
             for wc, prep in zip(self.wcs, preps):
-                key = (id(model), prep.n_steps, len(idx))
-                if key not in self._funcs:
-                    self._funcs[key] = _summary_function(model, prep.n_steps, len(idx))
-                e, hi, bad = (np.asarray(v).ravel() for v in self._funcs[key](
-                    model.initial_state(), prep.data_dm, prep.ctrl_dm, ca.DM(P), cap))
-                energy[idx] += wc.weight * e / J_PER_KWH / wc.distance_km
-                pmax[idx] = np.maximum(pmax[idx], hi)
-                n_inf[idx] += bad
+                dt = prep.data[DATA_ROWS.index("dt_s")]
+                for col, q in enumerate(idx):  # the compiled kernel, one run per design (its step outputs kept)
+                    ctrl = prep.ctrl
+                    if self.per_design:
+                        ctrl = controls_for(model, wc.cycle, params=dict(zip(model.param_names, P[col])))
+                    y = model.kernel.run(x0, prep.data, ctrl, P[col], timeseries=True).Y
+                    p = y[:, _I_P]
+                    energy[q] += wc.weight * float(np.maximum(p, caps[col]) @ dt) / J_PER_KWH / wc.distance_km
+                    pmax[q] = max(pmax[q], float(p.max()))
+                    n_inf[q] += float(np.count_nonzero(y[:, _I_INF] > 0.5))
         cost = np.array([make_design(self.problem, a, b, r, st, self.law).component_cost_eur for a, b, r in designs])
         ok = np.array([all(v >= -1e-6 for v in requirement_ok(self.problem, a, r).values()) for a, _, r in designs])
         caps = np.array([b for _, b, _ in designs])
@@ -441,13 +444,13 @@ def polish(batch: ExactBatch, design, weights: tuple[float, float], box: dict, *
            battery_tol_kwh: float = 0.5, ratio_step: float = 0.1, ratio_tol: float = 0.01, scan_points: int = 13):
     """Exact search from ``design`` on ``weights[0] J + weights[1] C [k€]`` (infeasible = +inf).
 
-    First a coarse scan along the scale in one mapped call (``scan_points`` values over the scale bounds,
+    First a coarse scan along the scale in one batch (``scan_points`` values over the scale bounds,
     the battery at the design's and at the design's × s / s₀: the battery's charge acceptance is what a
     larger motor's regeneration needs): the exact rule's all-regenerative threshold (serial blending)
     rewards larger motors more than the convex relaxation shows, and the exact objective has local
     minima.  Then a compass search from the better start: ``s``, ``E`` (and the ratios when
     ``search_ratios``) by ± a step, and the four (s, E) diagonals (a design on the range constraint
-    moves along it), all neighbours of an iterate in one mapped call; the best improving one is taken,
+    moves along it), all neighbours of an iterate in one batch; the best improving one is taken,
     else the steps are halved, until each is below its tolerance.
 
     Returns (design, objective value, number of exact evaluations).
@@ -507,7 +510,7 @@ def exact_grid(problem: Problem, cycles, scales, capacities, settings, ratios: d
     """The exact backward model at every point of a grid over ``(s, E)`` (and, optionally, ratios).
 
     Each point is a full run of every cycle (SoC carried, the blending rule, the envelope checks); many
-    points share one mapped CasADi call (:class:`ExactBatch`).  Feasible: no step beyond an envelope,
+    points go through the compiled kernel (:class:`ExactBatch`).  Feasible: no step beyond an envelope,
     the requirements, the range and the discharge limit met; charge clipped at ``C_ch E``.  The same mass
     law and costs as the co-design.
 

@@ -39,6 +39,9 @@ class CoDesignResult:
         ``polish_evaluations`` exact runs (of every cycle) it took.
     model_gap_pct
         ``100 (exact − convex) / exact`` energy per km at ``design``.
+    gear_sequence_history
+        Where the shift rule reads the design (``gear_sequence = "design"``): per round of the fixed point the
+        convex optimum and its sequence's gear changes (round 0: the problem's own design's sequence).
     binding, slacks
         When infeasible: the constraint family that cannot be met within the bounds and every family's
         phase-one slack (normalised).
@@ -68,6 +71,7 @@ class CoDesignResult:
     slacks: dict = field(default_factory=dict)
     message: str = ""
     ratio_history: list = field(default_factory=list)
+    gear_sequence_history: list = field(default_factory=list)
     switching_fit: object = None
     solution: ConvexSolution | None = field(default=None, repr=False)
 
@@ -95,7 +99,8 @@ class CoDesignResult:
         d = {k: getattr(self, k) for k in ("status", "solver", "solver_status", "objective_kind", "duality_gap",
                                           "objective", "solve_time_s", "solves", "wall_time_s",
                                           "convex_kwh_per_km", "convex_per_cycle_kwh_per_km", "model_gap_pct",
-                                          "binding", "slacks", "message", "ratio_history", "polish_evaluations",
+                                          "binding", "slacks", "message", "ratio_history", "gear_sequence_history",
+                                          "polish_evaluations",
                                           "exact_time_s")}
         for k in ("design", "exact", "sized", "exact_sized", "polished", "exact_polished", "switching_fit"):
             v = getattr(self, k)

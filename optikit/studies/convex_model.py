@@ -57,9 +57,10 @@ per-step coefficients (DPP) would compile once, but that compile took about
 
 The loss model is isolated in :func:`optikit.studies.co_design_losses.axle_coefficients`:
 the motor-plus-inverter loss of one axle as the perspective ``s ℓ(T / s, ω)``
-of a convex quadratic ``ℓ`` per speed.  A map-based motor (e.g. a VECTO E2
-map) fits in by providing the same coefficients from a per-speed
-non-negative fit of its map.
+of a convex quadratic ``ℓ`` per speed.  A map-based truck (a VECTO job such as
+the generic E2) is :class:`optikit.studies.co_design_map.MapConvexModel`: the
+same program, its coefficients from per-speed convex fits of the maps
+(:func:`optikit.studies.co_design_losses.map_axle_coefficients`).
 """
 
 from __future__ import annotations
@@ -105,6 +106,8 @@ class CycleSteps:
         Rear gear of each step (0 = first), from the problem's shift map. [-]
     regen_enable
         Share of each step in which the driveline can regenerate. [-]
+    motor_off
+        1 where the motors are not energised (VECTO's coasting), else 0; None: never. [-]
     """
 
     name: str
@@ -116,6 +119,8 @@ class CycleSteps:
     moving: np.ndarray
     gear: np.ndarray
     regen_enable: np.ndarray
+    #: 1 where the driver does not energise the motors (VECTO's coasting), else 0; None: never. [-]
+    motor_off: np.ndarray | None = None
 
     @property
     def distance_km(self) -> float:
@@ -240,6 +245,9 @@ class ConvexModel:
         ``min(share × demand, capacity)`` is concave).
     """
 
+    #: The step rows that make two moving steps one program row when they are equal.
+    ROW_KEYS = ("speed_mps", "accel_mps2", "grade", "gear", "regen_enable")
+
     def __init__(self, axles, truck, efficiency: float, cycles: list[CycleSteps], space: DesignSpace,
                  requirement_fn, regen_share: float = 1.0):
         self.axles, self.truck, self.efficiency = axles, truck, float(efficiency)
@@ -247,25 +255,26 @@ class ConvexModel:
         self.cycles, self.space, self.requirement_fn = cycles, space, requirement_fn
         st = {k: np.concatenate([getattr(c, k) for c in cycles]) for k in
               ("speed_mps", "accel_mps2", "grade", "dt_s", "moving", "gear", "regen_enable")}
+        st["motor_off"] = np.concatenate([np.zeros(c.n_steps) if c.motor_off is None else c.motor_off
+                                          for c in cycles])
         self.steps = st
         self.n = st["speed_mps"].size
         self.bounds = np.cumsum([0] + [c.n_steps for c in cycles])
-        # wheel force demand, affine in the mass: F = F0 + M f1 (zero while standing)
-        dem = [st["moving"] * np.asarray(vehicle.wheel_force_demand_n(truck, st["speed_mps"], st["accel_mps2"],
-                                                                       st["grade"], m), dtype=float)
-               for m in (0.0, 1.0)]
-        self.f0_n, self.f1_n_per_kg = dem[0], dem[1] - dem[0]
+        # wheel force demand, affine in the design: F = F0 + M f1 + s f2 (zero while standing)
+        self.f0_n, self.f1_n_per_kg, self.f2_n = self._demand(truck, st)
         self.wj = np.concatenate([c.weight * c.dt_s / 3600.0 / c.distance_km for c in cycles])  # kWh/km per kW
         self.aux_w = float(auxiliaries.power_w(truck))
-        m_lo = space.mass_kg(space.scale_min, space.battery_min_kwh)
-        m_hi = space.mass_kg(space.scale_max, space.battery_max_kwh)
-        f_lo, f_hi = self.f0_n + m_lo * self.f1_n_per_kg, self.f0_n + m_hi * self.f1_n_per_kg
+        corners = [(s_, e_) for s_ in (space.scale_min, space.scale_max) for e_ in (space.battery_min_kwh,
+                                                                                  space.battery_max_kwh)]
+        f_c = [self.f0_n + space.mass_kg(s_, e_) * self.f1_n_per_kg + s_ * self.f2_n for s_, e_ in corners]
+        f_lo, f_hi = np.min(f_c, axis=0), np.max(f_c, axis=0)
+        self.force_lo_n, self.force_hi_n = f_lo, f_hi
         act = st["moving"] > 0
         self.active = np.flatnonzero(act)
-        # moving steps with the same speed, acceleration, grade, gear and regeneration share are the same
-        # program rows (only their energy weights differ): one row each, weights summed (exact)
-        keys = np.column_stack([st[k][self.active] for k in ("speed_mps", "accel_mps2", "grade", "gear",
-                                                              "regen_enable")])
+        # moving steps with the same speed, acceleration, grade, gear and regeneration share (and whatever
+        # else :attr:`ROW_KEYS` lists) are the same program rows (only their energy weights differ): one row
+        # each, weights summed (exact)
+        keys = np.column_stack([st[k][self.active] for k in self.ROW_KEYS])
         _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
         self.rows = self.active[first]  # a representative step of each row
         self.row_of_active = inv.ravel()
@@ -277,6 +286,15 @@ class ConvexModel:
         self.standstill_kwh_per_km = float(self.wj[~act] @ np.full((~act).sum(), self.aux_w / KW))
         self.problem: cp.Problem | None = None
         self.ratios: dict = {}
+
+    def _demand(self, truck, st: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(F0, f1, f2) of the wheel force demand ``F0 + M f1 + s f2`` per step (eqs 2.1-2.3: f2 = 0).
+
+        [N], [N/kg], [N]."""
+        dem = [st["moving"] * np.asarray(vehicle.wheel_force_demand_n(truck, st["speed_mps"], st["accel_mps2"],
+                                                                       st["grade"], m), dtype=float)
+               for m in (0.0, 1.0)]
+        return dem[0], dem[1] - dem[0], np.zeros_like(dem[0])
 
     @property
     def step_classes(self) -> dict:
@@ -329,7 +347,7 @@ class ConvexModel:
         sp, a = self.space, self.rows
         e_guess = max(sp.battery_min_kwh, min(sp.battery_max_kwh, (1 + sp.reserve_fraction) * sp.range_km
                                               / max(sp.soc_window, 1e-9)))
-        f_ref = self.f0_n[a] + sp.mass_kg(1.0, e_guess) * self.f1_n_per_kg[a]
+        f_ref = self.f0_n[a] + sp.mass_kg(1.0, e_guess) * self.f1_n_per_kg[a] + self.f2_n[a]
         p_mech = f_ref * self.steps["speed_mps"][a] / KW
         return (p_mech > 0.5 * sp.c_rate_discharge_per_h * e_guess) | (p_mech < -0.5 * sp.c_rate_charge_per_h * e_guess)
 

@@ -288,3 +288,120 @@ def test_optimise_runs_co_design_as_a_study(tmp_path):
     d = load_problem(r.design_file)
     assert simulate(d, cyc).kwh_per_km == pytest.approx(r.objective_kwh_per_km, rel=1e-12)
     assert (Path(r.run_dir) / "operating_points.png").is_file()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A map-based truck: VECTO's generic E2 (problems/co_design_vecto_e2.toml)
+# ----------------------------------------------------------------------------------------------------------
+
+def _e2():
+    from pathlib import Path
+
+    from optikit.config import load_problem
+
+    return load_problem(Path(__file__).resolve().parents[2] / "problems" / "co_design_vecto_e2.toml")
+
+
+@pytest.fixture(scope="module")
+def e2_head():
+    pr = _e2()
+    return pr, load_problem_cycle(pr, "vecto_urban_delivery").head(300)
+
+
+def test_vecto_program_is_dcp_and_its_fits_follow_the_maps(e2_head):
+    from optikit.components import motor_map as mm
+    from optikit.studies.co_design_map import MapConvexModel
+
+    pr, cyc = e2_head
+    st = cd.settings_from_problem(pr)
+    model, _ = cd.build_model(pr, [cyc], st)
+    assert isinstance(model, MapConvexModel)
+    assert model.build(ex.problem_ratios(pr)) == []
+    assert model.problem.is_dcp()
+    k, on = model.coef, model._on
+    # convex: non-negative curvatures, and the kink at zero torque bends upwards
+    assert np.all(k.quadratic_motoring_w_per_nm2 >= 0) and np.all(k.quadratic_generating_w_per_nm2 >= 0)
+    assert np.all(k.linear_motoring_w_per_nm[on] + k.linear_generating_w_per_nm[on] >= -1e-9)
+    # the group's fitted loss at s = 1 against the motor map itself, at points between the fit's samples
+    m, n = pr.vecto.driveline.motor.motor, k.count
+    i = np.flatnonzero(on)
+    u = np.random.default_rng(3).uniform(0.0, 1.0, (i.size, 40))
+    t = k.motor_torque_lo_nm[i, None] + u * (k.motor_torque_hi_nm - k.motor_torque_lo_nm)[i, None]
+    tp, tn = np.maximum(t, 0.0), np.maximum(-t, 0.0)
+    fit = (k.no_load_w[i, None] + k.linear_motoring_w_per_nm[i, None] * tp + k.linear_generating_w_per_nm[i, None] * tn
+           + k.quadratic_motoring_w_per_nm2[i, None] * tp ** 2 + k.quadratic_generating_w_per_nm2[i, None] * tn ** 2)
+    exact = n * np.asarray(mm.loss_w(m, t / n, np.broadcast_to(k.omega_rad_s[i, None], t.shape)), dtype=float)
+    rel = np.max(np.abs(fit - exact), axis=1) / np.maximum(np.max(np.abs(exact), axis=1), 1.0)
+    assert np.max(rel) < 0.03  # the map at a fixed speed is nearly quadratic in the torque
+    rep = model.fit_report
+    assert rep["motor_worst_error_rel"] < 0.03 and rep["chain_worst_error_rel"] < 0.05
+    assert rep["battery_worst_error_rel"] < 0.2
+
+
+def test_vecto_convex_energy_equals_hand_calculation_on_a_climb():
+    """A constant climb (every step traction, one gear): the convex energy at a fixed design is VECTO's road
+    load written out here, through the maps' drivetrain and the motor map read by hand; the exact backward
+    model at that design is the same hand calculation with no fit."""
+    from optikit.components import motor_map as mm, vecto_truck as vt
+
+    pr = _e2()
+    st = cd.settings_from_problem(pr, range_km=10.0)
+    v, grade = 40.0 / 3.6, 0.03
+    t = np.arange(0.0, 301.0)
+    hill = Cycle("hill", t, np.full(t.size, v), np.full(t.size, grade))
+    model, _ = cd.build_model(pr, [hill], st)
+    s, e = 1.1, 300.0
+    ratios = ex.problem_ratios(pr)
+    assert model.build(ratios, fix=(s, e)) == []
+    sol = model.solve()
+    assert sol.status == "optimal"
+    gear = int(model.steps["gear"][model.active[0]])
+    assert np.all(model.steps["gear"][model.active] == gear)
+    law = ex.mass_law(pr, st)
+    mass = law.mass_kg(s, e)
+    truck = pr.vecto
+    th = math.atan(grade)
+    g = truck.road.gravity_mps2
+    force = (truck.rrc * mass * g * math.cos(th) + mass * g * math.sin(th)
+             + 0.5 * truck.air_density_kg_m3 * float(vt.drag_area_m2(truck.road, truck.cd_a0_m2, v)) * v * v)
+    dl = truck.driveline
+    r_w = truck.r_dyn_m
+    # the drivetrain backwards, stage by stage: axle gear, gear, motor stage (T_in = T_out / r + T_loss)
+    om, tq = v / r_w, force * r_w
+    for stage in (dl.axle, dl.gears[gear]):
+        tq = tq / stage.ratio + float(np.asarray(mm.lm.interp2(stage.backward, om * stage.ratio, tq / stage.ratio)))
+        om = om * stage.ratio
+    tq_motors = tq / dl.motor.stage.ratio / dl.motor.stage.efficiency
+    w_m = om * dl.motor.stage.ratio
+    count = dl.motor.count * s
+    p_hand = truck.aux_power_w + count * float(mm.electrical_power_w(dl.motor.motor, tq_motors / count, w_m))
+    j_hand = p_hand / (3600.0 * v)
+    assert sol.kwh_per_km == pytest.approx(j_hand, rel=2e-3)  # the fits: a line for the drivetrain, a quadratic
+    d = ex.make_design(pr, s, e, ratios, st, law)
+    ev = ex.exact_evaluate(pr, [hill], d, st)
+    assert ev.kwh_per_km == pytest.approx(j_hand, rel=1e-6)
+
+
+def test_vecto_co_design_on_a_head_against_an_exact_grid_and_simulate(e2_head):
+    """The E2 on 300 s of urban delivery: the final design is at least as good as the best point of an exact
+    (s, E) grid (0.2 % allowed), the convex optimum's own exact figure within 0.5 %, and the exact
+    re-evaluation is the backward model as `simulate` runs it (VECTO's shift rule at the design)."""
+    from optikit.backward.api import simulate
+
+    pr, cyc = e2_head
+    st = cd.settings_from_problem(pr, range_km=40.0)
+    r = cd.solve_co_design(pr, [cyc], st)
+    assert r.status == "optimal" and abs(r.duality_gap) < 1e-6
+    assert r.exact_final.feasible
+    assert len(r.gear_sequence_history) >= 1
+    f = r.final
+    g = ex.exact_grid(pr, [cyc], np.arange(0.5, 1.5 + 1e-9, 0.02),
+                      np.arange(max(st.battery_min_kwh, f.battery_kwh - 20.0), f.battery_kwh + 20.0 + 1e-9, 2.0), st)
+    assert g.best is not None
+    assert r.kwh_per_km <= g.best["kwh_per_km"] * (1 + 0.002)
+    assert r.exact.kwh_per_km <= g.best["kwh_per_km"] * (1 + 0.005)
+    law = ex.mass_law(pr, st)
+    pr_d = ex.design_problem(pr, f.battery_kwh, law)
+    sim = simulate(pr_d, cyc, params=r.exact_final.params)
+    assert sim.kwh_per_km == pytest.approx(r.exact_final.model_kwh_per_km, rel=1e-9)
+    assert sim.summary["infeasible_steps"] == 0
