@@ -18,7 +18,7 @@ from optikit.data.vecto.driver import VectoDriver
 from optikit.errors import InfeasibleCycleError
 from optikit.nonsmooth import current_eps
 from optikit.data.cycle import Cycle
-from optikit.controllers import default_shift_map, default_split_map, problem_controllers
+from optikit.controllers import default_shift_map, default_split_map, demand_brakes, problem_controllers
 from optikit.data.catalog import load_cycle
 
 __all__ = ["load_problem_cycle", "simulate", "traction_accel_limit_fn", "controls_for", "vecto_driver_forces",
@@ -274,9 +274,11 @@ def controls_for(model: BackwardModel, cycle, shift_map=None, split_map=None, pa
             shift_map = default_shift_map(model.problem)
         if hasattr(shift_map, "gears_for"):  # a rule that reads the powertrain (VECTO's AMT strategy)
             ctrl[C.gear] = shift_map.gears_for(model, cycle, params)
-        else:
+        else:  # the braking hold and the preview read whether each step's demand brakes
+            braking = demand_brakes(model, data[D.speed_mps], data[D.accel_mps2], data[D.grade], data[D.moving],
+                                    model.parameter_vector(params or {}))
             ctrl[C.gear] = shift_map.gear_sequence(data[D.speed_mps], data[D.accel_mps2], data[D.dt_s],
-                                                   grade=data[D.grade])
+                                                   grade=data[D.grade], braking=braking)
         # the regeneration each shift's traction interruption forfeits, as in the forward simulator
         ctrl[C.regen_enable] = shift_map.regen_enable(ctrl[C.gear], data[D.dt_s])
     if model.dual and split_map is None:

@@ -31,7 +31,7 @@ import tomllib
 from pathlib import Path
 
 from optikit.controllers.common import pwl_interp, pwl_weights
-from optikit.controllers.shift import (MIN_TIME_IN_GEAR_S, PREVIEW_LEVELS_MPS, ShiftMap, gear_indicator,
+from optikit.controllers.shift import (MIN_TIME_IN_GEAR_S, PREVIEW_LEVELS_MPS, ShiftMap, demand_brakes, gear_indicator,
                                        gear_sequences, regen_enable_from_gears, shift_decision, step_time_to_slowdown_s,
                                        time_to_slowdown_s)
 from optikit.controllers.split import MODE_BOTH, MODE_FRONT, MODE_REAR, SplitMap
@@ -42,7 +42,7 @@ __all__ = ["ShiftMap", "VectoAMTShift", "SplitMap", "MODE_BOTH", "MODE_FRONT", "
            "pwl_weights", "pwl_interp", "shift_decision", "gear_sequences", "gear_indicator",
            "regen_enable_from_gears", "load_controllers", "problem_controllers", "default_shift_map",
            "default_split_map", "shift_controller_from_dict", "time_to_slowdown_s",
-           "step_time_to_slowdown_s", "PREVIEW_LEVELS_MPS"]
+           "step_time_to_slowdown_s", "PREVIEW_LEVELS_MPS", "demand_brakes"]
 
 #: ``[shift_map] kind`` → controller class.
 SHIFT_KINDS = {"map": ShiftMap, "vecto-amt": VectoAMTShift}

@@ -36,6 +36,29 @@ levels :data:`PREVIEW_LEVELS_MPS` (a standstill, then every 5 km/h) and
 interpolated linearly between them; ``τ_b = 0`` turns
 the preview off (the default).  Anticipating the start of the deceleration,
 not its end, makes the preview independent of how hard the cycle brakes.
+Given whether each interval's demand brakes (:func:`demand_brakes`: the
+backward model's wheel-force demand at the reference's speed, acceleration
+and grade is negative on a moving step), the falling run is extended back
+over the braking intervals that lead into it (a descent braked at constant
+speed is announced too).  A second, upshift-only horizon ``τ_u,b``
+(``preview_up_time_s``) raises ``U_b`` alone when ``T(L_b) < τ_u,b``: no
+upshift for a burst that ends in a slow-down soon, while the downshift
+threshold stays the map's::
+
+    U_b' = max(U_b, V_b)    when  T(L_b) < max(τ_b, τ_u,b)
+
+An optional **braking hold** per boundary, the floor ``F_b``
+(``brake_floor_speed_mps``): while the demand brakes, the downshift threshold
+(the preview's raise included) is capped at ``F_b`` but not below the map's
+own ``D_b``, so that the gearbox does not shift down above ``F_b`` while it
+regenerates (the 0.5 s interruption would forfeit that regeneration)::
+
+    D_b'' = max(D_b, min(D_b', F_b))    while braking and F_b > 0
+
+``F_b = 0`` turns the hold off (the default).  The backward model
+(:func:`optikit.backward.api.controls_for`), the map optimiser
+(:class:`~optikit.controllers.synthesis.MapCosts`) and the forward simulator
+(from its reference) read the same :func:`demand_brakes`.
 
 The rule (:func:`shift_decision`), the one the backward model, the forward
 simulator and every optimiser execute: no shift before ``min_time_in_gear_s``
@@ -56,9 +79,14 @@ gives the backward model the share of each step outside the interruption
 Maps are read from TOML (``[shift_map]``: ``accel_breakpoints_mps2``,
 ``upshift_speed_kmh``, ``downshift_speed_kmh`` — a list for two gears, a list
 of lists (one per boundary) for more — ``grade_gain_kmh_per_pct``,
-``min_time_in_gear_s``, ``shift_time_s``, ``preview_time_s``, ``preview_speed_kmh``; the keys of
+``min_time_in_gear_s``, ``shift_time_s``, ``preview_time_s``, ``preview_speed_kmh``,
+``preview_up_time_s``, ``brake_floor_speed_kmh``; the keys of
 :meth:`ShiftMap.to_dict`).
 """
+
+# Size: about 700 lines, over the 600 of the style guide: the shift map is one controller (thresholds over demand,
+# grade gain, route preview, braking hold, minimum time in gear, the regeneration a shift forfeits) written once for
+# floats, arrays and CasADi, with its TOML form and the preview times both models read.
 
 from __future__ import annotations
 
@@ -73,7 +101,7 @@ from optikit.units import MPS_PER_KMH
 
 __all__ = ["ShiftMap", "MIN_TIME_IN_GEAR_S", "shift_decision", "gear_sequences", "regen_enable_from_gears",
            "gear_indicator", "time_to_slowdown_s", "step_time_to_slowdown_s", "preview_time_to_level",
-           "preview_thresholds", "STOP_SPEED_MPS", "PREVIEW_LEVELS_MPS", "NO_STOP_S"]
+           "preview_thresholds", "braking_hold", "demand_brakes", "STOP_SPEED_MPS", "PREVIEW_LEVELS_MPS", "NO_STOP_S"]
 
 #: Minimum time in gear of the ready shift rules (assumption: a typical
 #: automated-manual-transmission setting; long enough that a shift's lost speed
@@ -86,6 +114,8 @@ _GRADE_GAIN_FACTOR = MPS_PER_KMH * 100.0
 
 #: A reference sample at or below this speed is a standstill. [m/s]
 STOP_SPEED_MPS = 1e-3
+#: Optional per-boundary fields of a :class:`ShiftMap` (0 = off).
+_PER_BOUNDARY = ("preview_time_s", "preview_speed_mps", "preview_up_time_s", "brake_floor_speed_mps")
 #: The preview's speed levels: a standstill, then every 5 km/h to 60 km/h (``T(L)`` is interpolated between
 #: them, held at the ends). [m/s]
 PREVIEW_LEVELS_MPS = tuple([STOP_SPEED_MPS] + [k * 5.0 * MPS_PER_KMH for k in range(1, 13)])
@@ -93,7 +123,7 @@ PREVIEW_LEVELS_MPS = tuple([STOP_SPEED_MPS] + [k * 5.0 * MPS_PER_KMH for k in ra
 NO_STOP_S = 1e9
 
 
-def time_to_slowdown_s(time_s, speed_mps, at_s, levels_mps=PREVIEW_LEVELS_MPS) -> np.ndarray:
+def time_to_slowdown_s(time_s, speed_mps, at_s, levels_mps=PREVIEW_LEVELS_MPS, braking=None) -> np.ndarray:
     """Time from each of ``at_s`` to the start of the reference's deceleration to each level (module docstring):
     the first sample after the time at or below the level ends a strictly falling run of samples; the time to
     that run's first sample, 0 once it has begun (``NO_STOP_S`` when the reference does not fall to the level
@@ -107,6 +137,10 @@ def time_to_slowdown_s(time_s, speed_mps, at_s, levels_mps=PREVIEW_LEVELS_MPS) -
         When the decisions are taken. [s]
     levels_mps
         The speed levels. [m/s]
+    braking
+        Per interval between samples (n - 1 values), 1 where the demand brakes: the falling run then starts at
+        the first sample of the braking intervals that lead into it (the preview announces the braking phase
+        that ends in the slow-down, not only its falling part); None: the falling run alone.
 
     Returns
     -------
@@ -118,6 +152,10 @@ def time_to_slowdown_s(time_s, speed_mps, at_s, levels_mps=PREVIEW_LEVELS_MPS) -
     idx = np.arange(v.size)
     falling = np.r_[False, v[1:] < v[:-1]]
     run_start = np.maximum.accumulate(np.where(falling, 0, idx))  # first sample of the falling run ending here
+    if braking is not None:  # back over the braking intervals before the run: interval i ends at sample i
+        brakes = np.r_[False, np.asarray(braking, dtype=float) > 0.5]
+        brake_start = np.maximum.accumulate(np.where(brakes, 0, idx))
+        run_start = brake_start[run_start]
     out = np.full((len(levels_mps), q.size), NO_STOP_S)
     for j, lev in enumerate(levels_mps):
         hits = np.flatnonzero(v <= lev)
@@ -127,16 +165,17 @@ def time_to_slowdown_s(time_s, speed_mps, at_s, levels_mps=PREVIEW_LEVELS_MPS) -
     return out
 
 
-def step_time_to_slowdown_s(speed_mps, accel_mps2, dt_s) -> np.ndarray:
+def step_time_to_slowdown_s(speed_mps, accel_mps2, dt_s, braking=None) -> np.ndarray:
     """:func:`time_to_slowdown_s` at the start of each backward step, from the steps' mean speed, acceleration and
-    length (the samples are the cycle's start and the steps' ends; it starts at time 0), shape (n_levels, N). [s]"""
+    length (the samples are the cycle's start and the steps' ends; it starts at time 0; ``braking`` per step),
+    shape (n_levels, N). [s]"""
     v = np.asarray(speed_mps, dtype=float)
     a = np.asarray(accel_mps2, dtype=float)
     dt = np.broadcast_to(np.asarray(dt_s, dtype=float), v.shape)
     t_end = np.cumsum(dt)
     v_end = v + 0.5 * a * dt
     v0 = v[:1] - 0.5 * a[:1] * dt[:1]
-    return time_to_slowdown_s(np.r_[0.0, t_end], np.r_[v0, v_end], t_end - dt)
+    return time_to_slowdown_s(np.r_[0.0, t_end], np.r_[v0, v_end], t_end - dt, braking=braking)
 
 
 def preview_time_to_level(level_mps, times_to_levels):
@@ -145,14 +184,32 @@ def preview_time_to_level(level_mps, times_to_levels):
     return sum(w * t for w, t in zip(pwl_weights(level_mps, PREVIEW_LEVELS_MPS), times_to_levels))
 
 
-def preview_thresholds(up, down, time_to_level, preview_time_s, preview_speed_mps):
+def preview_thresholds(up, down, time_to_level, preview_time_s, preview_speed_mps, preview_up_time_s=0.0):
     """The thresholds of one boundary with the preview (module docstring): both raised to at least
-    ``preview_speed_mps`` when ``time_to_level`` (``T(L_b)``) is below ``preview_time_s`` (floats, arrays or
-    CasADi symbols). [m/s]"""
+    ``preview_speed_mps`` when ``time_to_level`` (``T(L_b)``) is below ``preview_time_s``, the upshift threshold
+    also when it is below ``preview_up_time_s`` (floats, arrays or CasADi symbols). [m/s]"""
     on = time_to_level < preview_time_s
-    u = up + on * (preview_speed_mps - up) * (preview_speed_mps > up)
+    on_up = 1.0 - (1.0 - on) * (1.0 - (time_to_level < preview_up_time_s))
+    u = up + on_up * (preview_speed_mps - up) * (preview_speed_mps > up)
     d = down + on * (preview_speed_mps - down) * (preview_speed_mps > down)
     return u, d
+
+
+def braking_hold(down, own_down, braking, floor_mps):
+    """The downshift threshold of one boundary with the braking hold (module docstring): while the demand brakes
+    (``braking`` 1) and the floor is set (> 0), the preview's raise of ``down`` is capped at ``floor_mps``, the
+    map's own threshold ``own_down`` staying in force: ``max(own_down, min(down, floor_mps))`` (floats, arrays or
+    CasADi symbols). [m/s]"""
+    capped = down + (down > floor_mps) * (floor_mps - down)
+    held = capped + (own_down > capped) * (own_down - capped)
+    return down + braking * (floor_mps > 0.0) * (held - down)
+
+
+def demand_brakes(model, speed_mps, accel_mps2, grade, moving, p):
+    """1 where the reference's wheel-force demand (``model.wheel_force_demand_n`` at the speed, demanded
+    acceleration and grade, in first gear) is negative on a moving step, else 0: what the braking hold reads
+    (floats, arrays or CasADi symbols; ``model`` the backward model of the truck, ``p`` its parameter vector). [-]"""
+    return moving * (model.wheel_force_demand_n(speed_mps, accel_mps2, grade, p) < 0.0)
 
 
 def gear_indicator(gear, g: int):
@@ -326,6 +383,13 @@ class ShiftMap:
         speed within it raises the boundary's thresholds to ``preview_speed_mps``; empty or 0 = no preview. [s]
     preview_speed_mps
         Per boundary, V_b: the speed the thresholds are raised to while the preview is on. [m/s]
+    preview_up_time_s
+        Per boundary, the upshift's own horizon τ_u,b: the reference falling to the boundary's braking downshift
+        speed within it raises the upshift threshold (only) to ``preview_speed_mps``; empty or 0 = the
+        preview's horizon only. [s]
+    brake_floor_speed_mps
+        Per boundary, F_b: while the demand brakes, the downshift threshold is capped at it (no downshift
+        above it while regenerating); empty or 0 = no hold. [m/s]
     """
 
     accel_breakpoints_mps2: tuple[float, ...] = (0.0,)
@@ -337,6 +401,8 @@ class ShiftMap:
     grade_gain_mps: tuple = ()
     preview_time_s: tuple = ()
     preview_speed_mps: tuple = ()
+    preview_up_time_s: tuple = ()
+    brake_floor_speed_mps: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "accel_breakpoints_mps2", as_tuple(self.accel_breakpoints_mps2))
@@ -344,7 +410,7 @@ class ShiftMap:
         object.__setattr__(self, "downshift_speed_mps", _boundary_rows(self.downshift_speed_mps, "downshift speeds"))
         gg = as_tuple(self.grade_gain_mps) if len(np.atleast_1d(self.grade_gain_mps)) else ()
         object.__setattr__(self, "grade_gain_mps", gg or (0.0,) * len(self.upshift_speed_mps))
-        for f in ("preview_time_s", "preview_speed_mps"):
+        for f in _PER_BOUNDARY:
             pv = as_tuple(getattr(self, f)) if len(np.atleast_1d(getattr(self, f))) else ()
             object.__setattr__(self, f, pv or (0.0,) * len(self.upshift_speed_mps))
         object.__setattr__(self, "min_time_in_gear_s", float(self.min_time_in_gear_s))
@@ -378,7 +444,7 @@ class ShiftMap:
                         source)
             if not math.isfinite(self.grade_gain_mps[b]):
                 raise ConfigError(f"shift map '{self.name}': grade gain{where} must be finite", source)
-        for f in ("preview_time_s", "preview_speed_mps"):
+        for f in _PER_BOUNDARY:
             vals = getattr(self, f)
             if len(vals) != nb:
                 raise ConfigError(f"shift map '{self.name}': {f} needs one value per boundary ({nb}), got "
@@ -411,7 +477,12 @@ class ShiftMap:
     @property
     def has_preview(self) -> bool:
         """True when some boundary looks ahead (a preview time > 0)."""
-        return any(t > 0.0 for t in self.preview_time_s)
+        return any(t > 0.0 for t in (*self.preview_time_s, *self.preview_up_time_s))
+
+    @property
+    def has_braking_hold(self) -> bool:
+        """True when some boundary holds its downshifts while the demand brakes (a floor > 0)."""
+        return any(f > 0.0 for f in self.brake_floor_speed_mps)
 
     # --- ready rules ----------------------------------------------------------------------------------
     @classmethod
@@ -466,19 +537,24 @@ class ShiftMap:
         (the map's braking downshift, on the level). [m/s]"""
         return tuple(r[0] for r in self.downshift_speed_mps)
 
-    def boundary_thresholds(self, accel_mps2, grade=0.0, slowdown_times_s=None):
+    def boundary_thresholds(self, accel_mps2, grade=0.0, slowdown_times_s=None, braking=None):
         """(upshift, downshift) speeds of every boundary, shape (G - 1, *accel.shape); with ``slowdown_times_s``
-        (:func:`step_time_to_slowdown_s`: one row per :data:`PREVIEW_LEVELS_MPS`) the preview's raise. [m/s]"""
+        (:func:`step_time_to_slowdown_s`: one row per :data:`PREVIEW_LEVELS_MPS`) the preview's raise, with
+        ``braking`` (1 where the demand brakes) the braking hold. [m/s]"""
         a = np.asarray(accel_mps2, dtype=float)
         th = np.asarray(grade, dtype=float)
         bp = self.accel_breakpoints_mps2
         up = np.stack([np.interp(a, bp, r) + k * th for r, k in zip(self.upshift_speed_mps, self.grade_gain_mps)])
         dn = np.stack([np.interp(a, bp, r) + k * th for r, k in zip(self.downshift_speed_mps, self.grade_gain_mps)])
+        own = dn.copy()
         if slowdown_times_s is not None and self.has_preview:
             tl = np.asarray(slowdown_times_s, dtype=float)
-            for b, (tau, vp, lev) in enumerate(zip(self.preview_time_s, self.preview_speed_mps,
-                                                   self.preview_levels_mps)):
-                up[b], dn[b] = preview_thresholds(up[b], dn[b], preview_time_to_level(lev, tl), tau, vp)
+            for b, (tau, vp, lev, tau_u) in enumerate(zip(self.preview_time_s, self.preview_speed_mps,
+                                                          self.preview_levels_mps, self.preview_up_time_s)):
+                up[b], dn[b] = preview_thresholds(up[b], dn[b], preview_time_to_level(lev, tl), tau, vp, tau_u)
+        if braking is not None and self.has_braking_hold:
+            br = np.asarray(braking, dtype=float)
+            dn = np.stack([braking_hold(dn[b], own[b], br, f) for b, f in enumerate(self.brake_floor_speed_mps)])
         return up, dn
 
     def thresholds(self, accel_mps2, grade=0.0):
@@ -487,18 +563,21 @@ class ShiftMap:
         up, dn = self.boundary_thresholds(accel_mps2, grade)
         return (up[0], dn[0]) if self.n_boundaries == 1 else (up, dn)
 
-    def gear_sequence(self, speed_mps, accel_mps2, dt_s, gear0: int = 0, grade=0.0) -> np.ndarray:
+    def gear_sequence(self, speed_mps, accel_mps2, dt_s, gear0: int = 0, grade=0.0, braking=None) -> np.ndarray:
         """Gear at each step of a backward cycle when the map drives the gearbox.
 
         The gear of step ``k`` is decided from the speed, demanded acceleration
         and grade of that step, and, with a preview, the times from the step's
         start to the reference's decelerations to the preview's levels
-        (:func:`step_time_to_slowdown_s`), by :func:`shift_decision` (hysteresis and the minimum time in gear), the
-        rule the forward simulator runs too.
+        (:func:`step_time_to_slowdown_s`), and with the braking hold whether the step's demand brakes
+        (``braking``: 1 where the wheel-force demand of the step is negative, :func:`demand_brakes`; None: no
+        hold, and the preview's falling runs alone), by
+        :func:`shift_decision` (hysteresis and the minimum time in gear), the rule the forward simulator runs too.
         """
         v = np.asarray(speed_mps, dtype=float)
-        tts = step_time_to_slowdown_s(v, accel_mps2, dt_s) if self.has_preview else None
-        up, dn = self.boundary_thresholds(accel_mps2, grade, tts)
+        br = None if braking is None else np.broadcast_to(np.asarray(braking, dtype=float), v.shape)
+        tts = step_time_to_slowdown_s(v, accel_mps2, dt_s, br) if self.has_preview else None
+        up, dn = self.boundary_thresholds(accel_mps2, grade, tts, br)
         up = np.broadcast_to(up, (self.n_boundaries, v.size))
         dn = np.broadcast_to(dn, (self.n_boundaries, v.size))
         return gear_sequences(v, dt_s, up[None], dn[None], self.min_time_in_gear_s, gear0)[0]
@@ -511,10 +590,12 @@ class ShiftMap:
     # --- as one vector (the forward simulator's compiled step takes it as an input) --------------------
     def parameter_vector(self) -> np.ndarray:
         """The map as one vector: breakpoints, upshift speeds (boundary by boundary), downshift speeds,
-        min time in gear, shift time, grade gains, preview times, preview speeds (SI units; :meth:`unpack`)."""
+        min time in gear, shift time, grade gains, preview times, preview speeds, upshift preview times, braking
+        floors (SI units; :meth:`unpack`)."""
         return np.array([*self.accel_breakpoints_mps2, *np.ravel(self.upshift_speed_mps),
                          *np.ravel(self.downshift_speed_mps), self.min_time_in_gear_s, self.shift_time_s,
-                         *self.grade_gain_mps, *self.preview_time_s, *self.preview_speed_mps])
+                         *self.grade_gain_mps, *self.preview_time_s, *self.preview_speed_mps,
+                         *self.preview_up_time_s, *self.brake_floor_speed_mps])
 
     @staticmethod
     def unpack(vec, n_breakpoints: int, n_boundaries: int = 1) -> dict:
@@ -528,9 +609,11 @@ class ShiftMap:
                 "min_time_in_gear_s": vec[o_t], "shift_time_s": vec[o_t + 1],
                 "grade_gain": [vec[o_t + 2 + b] for b in range(B)],
                 "preview_time": [vec[o_t + 2 + B + b] for b in range(B)],
-                "preview_speed": [vec[o_t + 2 + 2 * B + b] for b in range(B)]}
+                "preview_speed": [vec[o_t + 2 + 2 * B + b] for b in range(B)],
+                "preview_up_time": [vec[o_t + 2 + 3 * B + b] for b in range(B)],
+                "brake_floor": [vec[o_t + 2 + 4 * B + b] for b in range(B)]}
 
-    def thresholds_expr(self, accel_mps2, vec=None, grade=0.0, slowdown_times_s=None):
+    def thresholds_expr(self, accel_mps2, vec=None, grade=0.0, slowdown_times_s=None, braking=None):
         """(upshift, downshift) speeds of every boundary as expressions (lists of ``G - 1``). [m/s]
 
         Parameters
@@ -544,15 +627,21 @@ class ShiftMap:
         slowdown_times_s
             Times to the reference's decelerations to each of :data:`PREVIEW_LEVELS_MPS`
             (:func:`time_to_slowdown_s`); None: no preview. [s]
+        braking
+            1 where the demand brakes (the braking hold); None: no hold.
         """
         f = self.unpack(self.parameter_vector() if vec is None else vec, self.n_breakpoints, self.n_boundaries)
         w = pwl_weights(accel_mps2, f["accel"])
         up = [sum(wi * y for wi, y in zip(w, r)) + k * grade for r, k in zip(f["up"], f["grade_gain"])]
         dn = [sum(wi * y for wi, y in zip(w, r)) + k * grade for r, k in zip(f["down"], f["grade_gain"])]
+        own = list(dn)
         if slowdown_times_s is not None:
             for b in range(self.n_boundaries):
                 t_lev = preview_time_to_level(f["down"][b][0], slowdown_times_s)
-                up[b], dn[b] = preview_thresholds(up[b], dn[b], t_lev, f["preview_time"][b], f["preview_speed"][b])
+                up[b], dn[b] = preview_thresholds(up[b], dn[b], t_lev, f["preview_time"][b], f["preview_speed"][b],
+                                                  f["preview_up_time"][b])
+        if braking is not None:
+            dn = [braking_hold(d, o, braking, fl) for d, o, fl in zip(dn, own, f["brake_floor"])]
         return up, dn
 
     # --- TOML -----------------------------------------------------------------------------------------
@@ -570,6 +659,8 @@ class ShiftMap:
             "shift_time_s": ("shift_time_s", float, None),
             "preview_time_s": ("preview_time_s", list, None),
             "preview_speed_kmh": ("preview_speed_mps", list, MPS_PER_KMH),
+            "preview_up_time_s": ("preview_up_time_s", list, None),
+            "brake_floor_speed_kmh": ("brake_floor_speed_mps", list, MPS_PER_KMH),
         })
         kind = kw.pop("kind", "map")
         if kind != "map":
@@ -599,4 +690,8 @@ class ShiftMap:
         if self.has_preview:
             out["preview_time_s"] = list(self.preview_time_s)
             out["preview_speed_kmh"] = [v / MPS_PER_KMH for v in self.preview_speed_mps]
+            if any(t > 0.0 for t in self.preview_up_time_s):
+                out["preview_up_time_s"] = list(self.preview_up_time_s)
+        if self.has_braking_hold:
+            out["brake_floor_speed_kmh"] = [v / MPS_PER_KMH for v in self.brake_floor_speed_mps]
         return out

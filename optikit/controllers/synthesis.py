@@ -28,8 +28,8 @@ import numpy as np
 
 from optikit._codegen import load_library
 from optikit.controllers.common import pwl_weights
-from optikit.controllers.shift import (NO_STOP_S, PREVIEW_LEVELS_MPS, ShiftMap, gear_indicator, gear_sequences,
-                                       preview_thresholds, preview_time_to_level, shift_decision,
+from optikit.controllers.shift import (NO_STOP_S, PREVIEW_LEVELS_MPS, ShiftMap, braking_hold, gear_indicator,
+                                       gear_sequences, preview_thresholds, preview_time_to_level, shift_decision,
                                        step_time_to_slowdown_s)
 
 __all__ = ["initial_thresholds", "MapCosts", "INFEASIBLE_COST"]
@@ -39,9 +39,12 @@ __all__ = ["initial_thresholds", "MapCosts", "INFEASIBLE_COST"]
 INFEASIBLE_COST = 1e15
 
 _BIG_S = 1e9
-#: Rows of the compiled step's data before the breakpoint weights: speed, grade, dt, reset, weight, and the
-#: times to the preview levels.
-_ND0 = 5 + len(PREVIEW_LEVELS_MPS)
+#: Rows of the compiled step's data before the breakpoint weights: speed, grade, dt, reset, weight, braking, and
+#: the times to the preview levels.
+_ND0 = 6 + len(PREVIEW_LEVELS_MPS)
+#: Map entries of :meth:`MapCosts.vector` per boundary besides the thresholds: grade gain, preview time, preview
+#: speed, upshift preview time, braking floor (and one minimum time in gear for the map).
+_NPB = 5
 
 
 def initial_thresholds(speed_mps, accel_mps2, gears, moving, breakpoints, n_gears: int) -> np.ndarray:
@@ -83,16 +86,16 @@ def initial_thresholds(speed_mps, accel_mps2, gears, moving, breakpoints, n_gear
 
 @functools.lru_cache(maxsize=16)
 def _step_function(n_gears: int, n_bp: int) -> ca.Function:
-    """``step(x[4], d[5 + n_levels + n_bp + 2G], p[2 B n_bp + 3 B + 1 + B n_levels]) -> x_next``: one step of the
+    """``step(x[4], d[6 + n_levels + n_bp + 2G], p[2 B n_bp + 5 B + 1 + B n_levels]) -> x_next``: one step of the
     rule and its cost (the last entries of ``p``: per boundary the interpolation weights of its preview level, which
     are the map's, computed once per map by :meth:`MapCosts.evaluate`)."""
     G, B = n_gears, n_gears - 1
     n_lev = len(PREVIEW_LEVELS_MPS)
     x = ca.SX.sym("x", 4)
     d = ca.SX.sym("d", _ND0 + n_bp + 2 * G)
-    p = ca.SX.sym("p", 2 * B * n_bp + 3 * B + 1 + B * n_lev)
-    v, grade, dt, reset, omega = d[0], d[1], d[2], d[3], d[4]
-    t_lev = [d[5 + j] for j in range(len(PREVIEW_LEVELS_MPS))]
+    p = ca.SX.sym("p", 2 * B * n_bp + _NPB * B + 1 + B * n_lev)
+    v, grade, dt, reset, omega, braking = d[0], d[1], d[2], d[3], d[4], d[5]
+    t_lev = [d[6 + j] for j in range(len(PREVIEW_LEVELS_MPS))]
     w = [d[_ND0 + i] for i in range(n_bp)]
     c = [d[_ND0 + n_bp + g] for g in range(G)]
     s = [d[_ND0 + n_bp + G + g] for g in range(G)]
@@ -102,9 +105,11 @@ def _step_function(n_gears: int, n_bp: int) -> ca.Function:
     t_min = p[2 * B * n_bp + B]
     o_pv = 2 * B * n_bp + B + 1
     for b in range(B):
-        wl = [p[o_pv + 2 * B + b * n_lev + j] for j in range(n_lev)]  # the weights of its braking downshift speed
+        wl = [p[o_pv + 4 * B + b * n_lev + j] for j in range(n_lev)]  # the weights of its braking downshift speed
         t_b = sum(w * t for w, t in zip(wl, t_lev))
-        up[b], dn[b] = preview_thresholds(up[b], dn[b], t_b, p[o_pv + b], p[o_pv + B + b])
+        own = dn[b]
+        up[b], dn[b] = preview_thresholds(up[b], dn[b], t_b, p[o_pv + b], p[o_pv + B + b], p[o_pv + 2 * B + b])
+        dn[b] = braking_hold(dn[b], own, braking, p[o_pv + 3 * B + b])
     gear = (1.0 - reset) * x[0]
     t_in = (1.0 - reset) * x[1] + reset * _BIG_S
     g_new, shifted = shift_decision(gear, t_in, v, up, dn, t_min)
@@ -186,10 +191,16 @@ class MapCosts:
         The maps' acceleration breakpoints. [m/s²]
     n_gears
         Number of gears.
+    speed_views, view_delays_s
+        Further speeds the rule decides on (the objective is the mean over the views) and how much later than
+        the step's start each decides. [m/s], [s]
+    braking
+        1 where the step's demand brakes (:func:`~optikit.controllers.shift.demand_brakes`): the braking hold,
+        and the preview's braking phase; default none.
     """
 
     def __init__(self, speed_mps, accel_mps2, grade, dt_s, starts, omega, breakpoints, n_gears: int,
-                 speed_views=None, view_delays_s=None):
+                 speed_views=None, view_delays_s=None, braking=None):
         self.v = np.asarray(speed_mps, float)
         self.views = [np.asarray(x, float) for x in speed_views] if speed_views else [self.v]
         #: Per view, how much later than the step's start it decides (its preview times that much shorter). [s]
@@ -199,6 +210,8 @@ class MapCosts:
         self.a = np.asarray(accel_mps2, float)
         self.grade = np.asarray(grade, float)
         self.dt = np.asarray(dt_s, float)
+        #: 1 where the step's demand brakes (the maps' braking hold), else 0.
+        self.braking = np.zeros(self.n) if braking is None else np.asarray(braking, float)
         self.reset = np.zeros(self.n)
         self.reset[np.asarray(starts, int)] = 1.0
         self.starts = np.asarray(starts, int)
@@ -207,9 +220,11 @@ class MapCosts:
         self.G = int(n_gears)
         self.B = self.G - 1
         self.W = np.asarray(np.broadcast_to(np.asarray(pwl_weights(self.a, self.bp), float), (len(self.bp), self.n)))
-        # the preview: times from each step's start until its own cycle's reference falls to each level
+        # the preview: times from each step's start until its own cycle's reference begins the braking that takes
+        # it down to each level
         ends = np.r_[self.starts[1:], self.n]
-        self.t_levels = np.hstack([step_time_to_slowdown_s(self.v[a_:b_], self.a[a_:b_], self.dt[a_:b_])
+        self.t_levels = np.hstack([step_time_to_slowdown_s(self.v[a_:b_], self.a[a_:b_], self.dt[a_:b_],
+                                                           self.braking[a_:b_])
                                    for a_, b_ in zip(self.starts, ends)]) if self.n else \
             np.zeros((len(PREVIEW_LEVELS_MPS), 0))
         self._d = None
@@ -218,7 +233,7 @@ class MapCosts:
     def with_breakpoints(self, breakpoints) -> "MapCosts":
         """The same steps and costs for maps with other acceleration breakpoints."""
         out = MapCosts(self.v, self.a, self.grade, self.dt, self.starts, self.omega, breakpoints, self.G, self.views,
-                       self.view_delays)
+                       self.view_delays, self.braking)
         if self._d is not None:
             out.set_costs(self.c, self.s)
         return out
@@ -234,7 +249,7 @@ class MapCosts:
 
     @property
     def n_params(self) -> int:
-        return 2 * self.B * len(self.bp) + 3 * self.B + 1
+        return 2 * self.B * len(self.bp) + _NPB * self.B + 1
 
     def set_costs(self, costs, shifts) -> None:
         """Per-step costs of each gear (G × N) and of a shift into each gear (G × N). [J]"""
@@ -245,7 +260,7 @@ class MapCosts:
                              f"{c.shape} and {s.shape}")
         self.c = np.where(np.isfinite(c), c, INFEASIBLE_COST)
         self.s = np.where(np.isfinite(s), s, INFEASIBLE_COST)
-        self._d = [np.ascontiguousarray(np.vstack([v, self.grade, self.dt, self.reset, self.omega,
+        self._d = [np.ascontiguousarray(np.vstack([v, self.grade, self.dt, self.reset, self.omega, self.braking,
                                                    self._view_levels(delay), self.W, self.c, self.s]).T)
                    for v, delay in zip(self.views, self.view_delays)]
 
@@ -256,10 +271,10 @@ class MapCosts:
 
     def vector(self, smap: ShiftMap) -> np.ndarray:
         """A map's entries in the order of the compiled step: up, down (boundary by boundary), grade gains,
-        minimum time in gear, preview times, preview speeds (SI)."""
+        minimum time in gear, preview times, preview speeds, upshift preview times, braking floors (SI)."""
         return np.array([*np.ravel(smap.upshift_speed_mps), *np.ravel(smap.downshift_speed_mps),
                          *smap.grade_gain_mps, smap.min_time_in_gear_s, *smap.preview_time_s,
-                         *smap.preview_speed_mps])
+                         *smap.preview_speed_mps, *smap.preview_up_time_s, *smap.brake_floor_speed_mps])
 
     def evaluate(self, P, gears: bool = False):
         """Objective [sum of ω c] and shift count of each map (rows of ``P``, :meth:`vector` layout).
@@ -320,7 +335,10 @@ class MapCosts:
             o = 2 * B * nb + B + 1
             lev = P[:, B * nb: 2 * B * nb].reshape(-1, B, nb)[:, :, 0]  # the braking downshift speeds (M, B)
             t_b = preview_time_to_level(lev[:, :, None], t_levels[:, None, None, sl])
-            up, dn = preview_thresholds(up, dn, t_b, P[:, o: o + B][:, :, None], P[:, o + B: o + 2 * B][:, :, None])
+            own = dn
+            up, dn = preview_thresholds(up, dn, t_b, P[:, o: o + B][:, :, None], P[:, o + B: o + 2 * B][:, :, None],
+                                        P[:, o + 2 * B: o + 3 * B][:, :, None])
+            dn = braking_hold(dn, own, self.braking[None, None, sl], P[:, o + 3 * B: o + 4 * B][:, :, None])
             g = gear_sequences(speed[sl], self.dt[sl], up, dn, P[:, 2 * B * nb + B])
             prev = np.concatenate([np.zeros((g.shape[0], 1), np.int8), g[:, :-1]], axis=1)
             sh = g != prev

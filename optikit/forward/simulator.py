@@ -7,7 +7,8 @@ One step of ``Δt`` (default 0.1 s) from ``t_k`` to ``t_{k+1}``:
    of the step is ``a_ref = (v_ref(t_{k+1}) - v_ref(t_k)) / Δt``.
 2. **Gear** (several gears): the shift map decides from the speed ``v_k``, the
    demanded acceleration ``a_ref``, the grade and, with a preview, the times
-   until the reference falls to the preview's speed levels
+   until the reference begins the braking that takes it down to the preview's
+   speed levels, with the braking hold whether the reference's demand brakes
    (:func:`optikit.controllers.shift_decision`,
    the backward model's rule), or VECTO's rule from each gear's operating
    point at the reference demand (:func:`optikit.controllers.vecto_amt.vecto_step`,
@@ -112,11 +113,11 @@ from optikit._codegen import load_library
 from optikit.backward.result import energy_summary, thermal_summary
 from optikit._codegen import jit_available
 from optikit.backward.model import LOSS_PARTS, OUTPUTS, BackwardModel
-from optikit.backward.schema import CTRL_ROWS
+from optikit.backward.schema import CTRL_ROWS, D as DATA_ROW
 from optikit.components import brakes, vehicle
 from optikit.config import Problem
 from optikit.controllers import (PREVIEW_LEVELS_MPS, ShiftMap, SplitMap, VectoAMTShift, default_shift_map,
-                                 default_split_map, shift_decision, time_to_slowdown_s, vecto_amt)
+                                 default_split_map, demand_brakes, shift_decision, time_to_slowdown_s, vecto_amt)
 from optikit.errors import ConfigError
 from optikit.forward.driver import DriverSettings, check_loop_stability
 from optikit.nonsmooth import clip, current_eps, fabs, fmax, where_positive
@@ -128,7 +129,7 @@ __all__ = ["ForwardModel", "ForwardResult", "simulate", "default_shift_map", "ST
 
 
 #: Reference inputs per step: the reference speed at the step's ends, the grade, and the preview of the route (the
-#: times from the step's start to the reference's decelerations to each of the shift maps' preview levels,
+#: times from the step's start to the reference's braking phases down to each of the shift maps' preview levels,
 #: :func:`optikit.controllers.time_to_slowdown_s`).
 REF_ROWS = ("speed_ref_start_mps", "speed_ref_end_mps", "grade",
             *(f"time_to_slowdown_{j}_s" for j in range(len(PREVIEW_LEVELS_MPS))))
@@ -266,7 +267,9 @@ class ForwardModel:
             else:
                 f = sm.unpack(shv, sm.n_breakpoints, sm.n_boundaries)
                 t_lev = [ref[3 + j] for j in range(len(PREVIEW_LEVELS_MPS))] if sm.has_preview else None
-                up, dn = sm.thresholds_expr(a_ref, shv, grade, t_lev)
+                # the braking hold reads whether the reference's demand brakes, as the backward model's step does
+                brk = demand_brakes(bm, vr_mid, a_ref, grade, ref_moving, p) if sm.has_braking_hold else None
+                up, dn = sm.thresholds_expr(a_ref, shv, grade, t_lev, brk)
                 gear, shifted = shift_decision(S["gear"], S["time_in_gear_s"], v, up, dn, f["min_time_in_gear_s"],
                                                busy)
                 rem = shifted * f["shift_time_s"] + (1.0 - shifted) * S["shift_remaining_s"]
@@ -460,17 +463,26 @@ class ForwardModel:
     # ------------------------------------------------------------------
     # Numeric use
     # ------------------------------------------------------------------
-    def prepare(self, cycle, dt_s: float = 0.1) -> "ForwardInputs":
+    def prepare(self, cycle, dt_s: float = 0.1, params: dict | None = None) -> "ForwardInputs":
         """The reference on the simulation grid, kept per cycle object and step for every later run.
 
         The route-preview rows (time to the next slow-down) are computed only for a gearbox that shifts:
-        no other controller reads them.
+        no other controller reads them.  A shift map's preview counts the braking phase before each fall: whether
+        each interval of the cycle's reference brakes is the backward model's
+        (:func:`optikit.controllers.demand_brakes` of its step data with ``params``).
         """
         preview = self.backward.multi_speed
-        key = (float(dt_s), preview)
+        braking = None
+        if preview and isinstance(self.shift_map, ShiftMap) and self.shift_map.has_preview:
+            bm = self.backward
+            data = bm.cycle_data(cycle)
+            braking = np.asarray(demand_brakes(bm, data[DATA_ROW.speed_mps], data[DATA_ROW.accel_mps2],
+                                               data[DATA_ROW.grade], data[DATA_ROW.moving],
+                                               bm.parameter_vector(params or {})), dtype=bool)
+        key = (float(dt_s), preview, None if braking is None else hashlib.sha1(np.packbits(braking)).hexdigest())
         per_cycle = _INPUTS.setdefault(cycle, {})
         if key not in per_cycle:
-            per_cycle[key] = ForwardInputs.from_cycle(cycle, dt_s, preview=preview)
+            per_cycle[key] = ForwardInputs.from_cycle(cycle, dt_s, preview=preview, braking=braking)
         return per_cycle[key]
 
     def initial_state(self, inputs: "ForwardInputs", params: dict | None = None) -> np.ndarray:
@@ -497,7 +509,7 @@ class ForwardModel:
         if not isinstance(driver, DriverSettings):
             raise ConfigError(f"driver must be an optikit.forward.DriverSettings, got {type(driver).__name__}")
         p = self.backward.parameter_vector(params or {})
-        inputs = inputs if inputs is not None else self.prepare(cycle, dt_s)
+        inputs = inputs if inputs is not None else self.prepare(cycle, dt_s, params)
         check_loop_stability(driver, self.plant_gains_mps2(p), inputs.dt_s)
         jit = jit_available() if jit is None else bool(jit)
         spv = self.split_map.parameter_vector() if self.split_map is not None else np.zeros(1)
@@ -716,9 +728,10 @@ class ForwardInputs:
         return ca.DM(self.ref_rows.T)
 
     @classmethod
-    def from_cycle(cls, cycle, dt_s: float = 0.1, preview: bool = True) -> "ForwardInputs":
+    def from_cycle(cls, cycle, dt_s: float = 0.1, preview: bool = True, braking=None) -> "ForwardInputs":
         """The reference of ``cycle`` on a grid of ``dt_s``; without ``preview`` the route-preview rows say
-        "no slow-down ahead" (for controllers that do not read them)."""
+        "no slow-down ahead" (for controllers that do not read them); ``braking`` (per interval of the cycle,
+        :func:`optikit.controllers.time_to_slowdown_s`) extends each fall back over the braking before it."""
         if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not (0.0 < dt_s <= 1.0):
             raise ConfigError(f"forward step dt_s = {dt_s!r} is outside the allowed (0, 1] s")
         n = max(1, int(round(cycle.duration_s / dt_s)))
@@ -726,7 +739,7 @@ class ForwardInputs:
         t[-1] = cycle.time_s[-1]
         vr = np.interp(t, cycle.time_s, cycle.speed_mps)
         g = np.interp(t, cycle.time_s, cycle.grade)
-        t_lev = (time_to_slowdown_s(cycle.time_s, cycle.speed_mps, t[:-1]) if preview else
+        t_lev = (time_to_slowdown_s(cycle.time_s, cycle.speed_mps, t[:-1], braking=braking) if preview else
                  np.full((len(PREVIEW_LEVELS_MPS), n), _BIG))
         ref = np.vstack([vr[:-1], vr[1:], 0.5 * (g[:-1] + g[1:]), t_lev])
         return cls(cycle.name, cycle.duration_s / n, t, vr, g, np.ascontiguousarray(ref.T))

@@ -104,9 +104,12 @@ class GearboxSettings:
                               "on vecto2015_urban_delivery without the preview, < 1 with it.", kind=bool)
     map_speed_views: bool = setting(True, "Map objective: the mean over the rule deciding on each step's mean, start "
                                     "and end speed (robust to the forward simulator's decision timing).", kind=bool)
-    map_preview: bool = setting(True, "Give each boundary a route preview: the reference beginning its deceleration "
-                                "to the boundary's braking downshift speed within a horizon raises its thresholds "
-                                "(shift down before braking, as the DP does).", kind=bool)
+    map_preview: bool = setting(True, "Give each boundary a route preview: the reference beginning the braking "
+                                "that takes it down to the boundary's braking downshift speed within a horizon raises "
+                                "its thresholds (shift down before braking, as the DP does), within a second horizon "
+                                "its upshift threshold (no upshift for a short burst).", kind=bool)
+    map_brake_hold: bool = setting(True, "Give each boundary a braking hold: no downshift above a floor speed while "
+                                   "the demand brakes (a shift then forfeits regeneration).", kind=bool)
     map_max_polls: int = setting(400, "Compass polls per start of the map search.", "-", 1, 100000, kind=int)
     map_ratio_step: float = setting(1.0, "Ratio grid screened for the map (0: only the DP bound's ratios).",
                                     "-", 0.0, 5.0)
@@ -204,7 +207,8 @@ def design_map(ctx: StudyContext, costs: GearCosts, box, r_dp, dp_res, t: dict):
     mc = gm.map_costs_for(costs, bp, s.map_speed_views)
     v_top = float(np.max(costs.ev.data[ROW.speed_mps, : costs.ev.n])) * 3.6 + 10.0
     par = gm.MapParameters(G - 1, bp, grade=s.map_grade, t_min_lo_s=s.min_time_in_gear_s,
-                           shift_time_s=s.shift_time_s, v_max_kmh=v_top, preview=s.map_preview)
+                           shift_time_s=s.shift_time_s, v_max_kmh=v_top, preview=s.map_preview,
+                           preview_up=s.map_preview, brake_hold=s.map_brake_hold)
     t0 = time.perf_counter()
     mc.set_costs(*costs.map_rows(r_dp))
     first = gm.optimise_map(mc, par, _starts(ctx, mc, par, [d.gears for d in dp_res]), max_polls=s.map_max_polls)
@@ -251,7 +255,8 @@ def design_map(ctx: StudyContext, costs: GearCosts, box, r_dp, dp_res, t: dict):
                                                         "start_kwh_per_km": first.start_objective_kwh_per_km,
                                                         "starts": first.starts, "evaluations": first.evaluations},
             "screening": screening, "rounds": rounds, "map_evaluations": mc.evaluations,
-            "parameters": {"breakpoints_mps2": list(bp), "grade": s.map_grade, "preview": s.map_preview}}
+            "parameters": {"breakpoints_mps2": list(bp), "grade": s.map_grade, "preview": s.map_preview,
+                           "brake_hold": s.map_brake_hold}}
     return tuple(float(x) for x in ratios), smap, f, info
 
 

@@ -26,7 +26,12 @@ shift later); the minimum time in gear (s, from the DP's upwards); optionally
 the route preview per boundary (:class:`~optikit.controllers.ShiftMap`: the
 horizon ``τ_b`` [s] within which a stop of the reference raises both
 thresholds to ``V_b`` [km/h]), so that the map can shift down while cruising
-before a stop as the DP does.
+before a stop as the DP does, and optionally its upshift-only horizon ``τ_u,b``
+[s]; optionally the braking hold per boundary (the floor ``F_b`` [km/h] above
+which no downshift is taken while the demand brakes,
+:func:`~optikit.controllers.shift.demand_brakes` of the backward model's step
+data, as the backward model and the forward simulator read it).  Both start
+off (0) in every start map.
 
 Method, and why
 ---------------
@@ -65,6 +70,7 @@ import numpy as np
 
 from optikit.backward.schema import D as ROW
 from optikit.controllers import ShiftMap
+from optikit.controllers.shift import demand_brakes
 from optikit.controllers.synthesis import MapCosts, initial_thresholds
 from optikit.methods import search
 from optikit.studies.gearbox_costs import GearCosts
@@ -101,14 +107,16 @@ def map_costs_for(costs: GearCosts, breakpoints, speed_views: bool = True) -> Ma
     v, a, dt = ev.data[ROW.speed_mps, :n], ev.data[ROW.accel_mps2, :n], ev.data[ROW.dt_s, :n]
     views = [v, np.maximum(v - 0.5 * a * dt, 0.0), np.maximum(v + 0.5 * a * dt, 0.0)] if speed_views else None
     delays = [0.0, 0.0, dt] if speed_views else None
+    braking = demand_brakes(ev.model, v, a, ev.data[ROW.grade, :n], ev.data[ROW.moving, :n], ev.p)
     return MapCosts(v, a, ev.data[ROW.grade, :n], dt, [sl.start for sl in costs.slices], ev.omega[:n], breakpoints,
-                    costs.G, views, delays)
+                    costs.G, views, delays, np.asarray(braking, dtype=float))
 
 
 @dataclass(frozen=True)
 class MapParameters:
     """The map's decision vector (module docstring): mids, half bands [km/h], grade gains [km/h per %],
-    minimum time in gear [s], preview horizons [s] and speeds [km/h]."""
+    minimum time in gear [s], preview horizons [s] and speeds [km/h], upshift preview horizons [s] (with
+    ``preview_up``), braking floors [km/h] (with ``brake_hold``)."""
 
     n_boundaries: int
     breakpoints: tuple
@@ -118,15 +126,23 @@ class MapParameters:
     shift_time_s: float = 0.5
     v_max_kmh: float = 150.0
     preview: bool = False
+    preview_up: bool = False
+    brake_hold: bool = False
 
     @property
     def nb(self) -> int:
         return len(self.breakpoints)
 
     @property
+    def preview_offset(self) -> int:
+        """Index of the first preview entry (B horizons, then B speeds)."""
+        return 2 * self.n_boundaries * self.nb + (self.n_boundaries if self.grade else 0) + 1
+
+    @property
     def size(self) -> int:
         B = self.n_boundaries
-        return 2 * B * self.nb + (B if self.grade else 0) + 1 + (2 * B if self.preview else 0)
+        return self.preview_offset + (2 * B if self.preview else 0) + (B if self.preview and self.preview_up else 0) \
+            + (B if self.brake_hold else 0)
 
     def encode(self, smap: ShiftMap) -> np.ndarray:
         """The vector of a map with these breakpoints (thresholds interpolated onto them otherwise)."""
@@ -138,6 +154,10 @@ class MapParameters:
         x.append(min(max(smap.min_time_in_gear_s, self.t_min_lo_s), self.t_min_hi_s))
         if self.preview:
             x += [*smap.preview_time_s, *(v / MPS_PER_KMH for v in smap.preview_speed_mps)]
+            if self.preview_up:
+                x += list(smap.preview_up_time_s)
+        if self.brake_hold:
+            x += [v / MPS_PER_KMH for v in smap.brake_floor_speed_mps]
         return np.array(x, dtype=float)
 
     def rows(self, X) -> np.ndarray:
@@ -151,11 +171,18 @@ class MapParameters:
         gg = X[:, o: o + B] * MPS_PER_KMH * _PCT if self.grade else np.zeros((X.shape[0], B))
         o += B if self.grade else 0
         t_min = X[:, o: o + 1]
+        zero = np.zeros((X.shape[0], B))
+        o += 1
+        pt, pv, pu, fl = zero, zero, zero, zero
         if self.preview:
-            pt, pv = X[:, o + 1: o + 1 + B], X[:, o + 1 + B: o + 1 + 2 * B] * MPS_PER_KMH
-        else:
-            pt, pv = np.zeros((X.shape[0], B)), np.zeros((X.shape[0], B))
-        return np.hstack([up, dn, gg, t_min, pt, pv])
+            pt, pv = X[:, o: o + B], X[:, o + B: o + 2 * B] * MPS_PER_KMH
+            o += 2 * B
+            if self.preview_up:
+                pu = X[:, o: o + B]
+                o += B
+        if self.brake_hold:
+            fl = X[:, o: o + B] * MPS_PER_KMH
+        return np.hstack([up, dn, gg, t_min, pt, pv, pu, fl])
 
     def to_map(self, x, name: str = "optimised") -> ShiftMap:
         r = self.rows(x)[0]
@@ -165,7 +192,9 @@ class MapParameters:
                         downshift_speed_mps=r[B * nb: 2 * B * nb].reshape(B, nb),
                         grade_gain_mps=r[2 * B * nb: o], min_time_in_gear_s=float(r[o]),
                         preview_time_s=r[o + 1: o + 1 + B], preview_speed_mps=r[o + 1 + B: o + 1 + 2 * B],
-                        shift_time_s=self.shift_time_s, name=name)
+                        preview_up_time_s=r[o + 1 + 2 * B: o + 1 + 3 * B],
+                        brake_floor_speed_mps=r[o + 1 + 3 * B: o + 1 + 4 * B], shift_time_s=self.shift_time_s,
+                        name=name)
 
     def bounds(self) -> list:
         B, nb = self.n_boundaries, self.nb
@@ -175,13 +204,18 @@ class MapParameters:
         b += [(self.t_min_lo_s, self.t_min_hi_s)]
         if self.preview:
             b += [(0.0, PREVIEW_TIME_MAX_S)] * B + [(0.0, self.v_max_kmh)] * B
+            if self.preview_up:
+                b += [(0.0, PREVIEW_TIME_MAX_S)] * B
+        if self.brake_hold:
+            b += [(0.0, self.v_max_kmh)] * B
         return b
 
     def steps(self) -> tuple[np.ndarray, np.ndarray]:
         """Initial compass steps and their floors."""
         B, nb = self.n_boundaries, self.nb
         h0 = [8.0] * (B * nb) + [4.0] * (B * nb) + ([2.0] * B if self.grade else []) + [2.0] + (
-            [8.0] * B + [8.0] * B if self.preview else [])
+            [8.0] * B + [8.0] * B if self.preview else []) + ([8.0] * B if self.preview and self.preview_up else []) \
+            + ([8.0] * B if self.brake_hold else [])
         return np.array(h0), np.full(len(h0), 0.25)
 
 
@@ -220,7 +254,9 @@ def dp_starts(mc: MapCosts, par: MapParameters, dp_gears: list[np.ndarray], hyst
         for hb in hysteresis_kmh:
             x = np.concatenate([thr.ravel(), np.full(thr.size, 0.5 * float(hb)), np.zeros(B) if par.grade else [],
                                 [par.t_min_lo_s], np.full(B, tau) if par.preview else [],
-                                np.full(B, par.v_max_kmh if tau > 0 else 0.0) if par.preview else []])
+                                np.full(B, par.v_max_kmh if tau > 0 else 0.0) if par.preview else [],
+                                np.zeros(B) if par.preview and par.preview_up else [],
+                                np.zeros(B) if par.brake_hold else []])
             label = f"dp-fit-{float(hb):g}kmh" + (f"-preview-{tau:g}s" if tau > 0 else "")
             out.append(par.to_map(x, name=label))
     return out
@@ -232,7 +268,7 @@ def preview_seed(mc: MapCosts, par: MapParameters, smap: ShiftMap) -> ShiftMap:
     x = par.encode(smap)
     f_best = float(mc.evaluate(par.rows(x))[0][0])
     B = par.n_boundaries
-    o = par.size - 2 * B  # the preview entries: B horizons, then B speeds
+    o = par.preview_offset  # the preview entries: B horizons, then B speeds
     for b in range(B):
         cands = []
         for tau in PREVIEW_TIMES_S:

@@ -397,6 +397,120 @@ def test_map_costs_with_preview_equal_a_hand_loop():
         assert o == pytest.approx(float(np.sum(om * (C[g, k] + (g != prev) * S[g, k]))), rel=1e-12)
 
 
+def test_time_to_slowdown_counts_the_braking_before_the_fall_by_hand():
+    """With the braking intervals given, the falling run starts at the first sample of the braking that leads into
+    it: the trace of :func:`test_time_to_slowdown_by_hand` braked at constant speed over t = 2..4 (a descent) and
+    while it falls (t = 4..8); braking at t = 0..1 that a non-braking interval separates from the fall, and at the
+    end (t = 11..12), change nothing."""
+    t = np.arange(13.0)
+    v = np.array([10, 10, 10, 10, 10, 8, 6, 3, 0, 0, 2, 4, 4], float)
+    at = np.array([0.0, 2.5, 4.0, 5.5, 7.9, 8.0, 10.0, 12.0])
+    braking = np.zeros(12)
+    braking[[0, 2, 3, 4, 5, 6, 7, 11]] = 1.0  # interval i runs from sample i to sample i + 1
+    out = time_to_slowdown_s(t, v, at, levels_mps=(1e-3, 5.0), braking=braking)
+    # the run ending at t = 8 now starts at t = 2 (interval 1 does not brake); 0 from t = 2 on
+    np.testing.assert_allclose(out[0], [2.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1e9, 1e9], atol=1e-12)
+    np.testing.assert_allclose(out[1], [2.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1e9], atol=1e-12)
+    # no braking anywhere: the falling runs alone (the figures of test_time_to_slowdown_by_hand)
+    np.testing.assert_allclose(time_to_slowdown_s(t, v, at, levels_mps=(1e-3,), braking=np.zeros(12))[0],
+                               [4.0, 1.5, 0.0, 0.0, 0.0, 1.0, 1e9, 1e9], atol=1e-12)
+
+
+def _two_stage_stop():
+    """Reference (1 s samples): 0 → 10 m/s in 10 s, 20 s at 10 m/s, braked 10 → 7 m/s (samples 30-33), 2 s at
+    7 m/s without braking, braked 7 → 0 (samples 35-42), 3 s standing; the steps' mean speed, acceleration, length
+    and braking flag (1 on the braked steps 30-32 and 35-41)."""
+    v_ref = np.r_[np.linspace(0, 10, 11), np.full(19, 10.0), [10.0, 9.0, 8.0, 7.0, 7.0, 7.0],
+                  np.linspace(7, 0, 8)[1:], np.zeros(3)]
+    vm, a = 0.5 * (v_ref[1:] + v_ref[:-1]), np.diff(v_ref)
+    braking = np.zeros(vm.size)
+    braking[[30, 31, 32, *range(35, 42)]] = 1.0
+    return v_ref, vm, a, np.ones(vm.size), braking
+
+
+def test_braking_hold_keeps_the_gear_while_braking_by_hand():
+    """A map that stays in second gear by its thresholds (up 5, down 1 m/s) with a preview of 5 s raising them to
+    20 m/s before the final fall to 1 m/s (it begins at sample 35: T = 35 - k < 5 on the steps k = 31..35): without
+    the hold it shifts down at step 31, while braking (mean 8.5 m/s); with a floor of 4 m/s it holds second gear on
+    the braked steps 31-32 (8.5, 7.5 m/s > 4) and shifts down on step 33, at 7 m/s without braking.  A floor below
+    the map's own threshold (0.5 < 1 m/s) leaves that threshold in force while braking (no raise): down on step 33
+    too.  The hold's thresholds are the same symbolically."""
+    v_ref, vm, a, dt, braking = _two_stage_stop()
+    kw = dict(accel_breakpoints_mps2=(-1.0, 1.0), upshift_speed_mps=(5.0, 5.0), downshift_speed_mps=(1.0, 1.0),
+              preview_time_s=(5.0,), preview_speed_mps=(20.0,))
+    free, held = ShiftMap(**kw), ShiftMap(**kw, brake_floor_speed_mps=(4.0,))
+    low = ShiftMap(**kw, brake_floor_speed_mps=(0.5,))
+    assert held.has_braking_hold and not free.has_braking_hold
+    first_down = [int(np.flatnonzero(np.diff(m.gear_sequence(vm, a, dt, braking=braking)) < 0)[0]) + 1
+                  for m in (free, held, low)]
+    assert first_down == [31, 33, 33]
+    g = held.gear_sequence(vm, a, dt, braking=braking)
+    assert g[10] == 1 and np.all(g[33:] == 0)
+    # the thresholds by hand: braked step 32 (preview on) capped at the floor, step 33 (not braked) raised
+    tl = step_time_to_slowdown_s(vm, a, dt, braking)
+    # the backward steps' preview equals the one of the reference samples the forward simulator reads
+    t = np.arange(v_ref.size, dtype=float)
+    np.testing.assert_allclose(tl, time_to_slowdown_s(t, v_ref, t[:-1], braking=braking), atol=1e-9)
+    up, dn = held.boundary_thresholds(a, 0.0, tl, braking)
+    assert dn[0, 32] == pytest.approx(4.0, abs=1e-12) and up[0, 32] == pytest.approx(20.0, abs=1e-12)
+    assert dn[0, 33] == pytest.approx(20.0, abs=1e-12)  # not braking: the preview's raise
+    assert dn[0, 20] == pytest.approx(1.0, abs=1e-12)  # no preview, braking or not: the map's own
+    vec = ca.SX.sym("m", held.parameter_vector().size)
+    xs, rows, br = ca.SX.sym("a"), ca.SX.sym("t", tl.shape[0]), ca.SX.sym("b")
+    ue, de = held.thresholds_expr(xs, vec, 0.0, [rows[j] for j in range(tl.shape[0])], br)
+    f = ca.Function("f", [xs, rows, br, vec], [ue[0], de[0]])
+    for k in range(a.size):
+        u, d = f(a[k], tl[:, k], braking[k], held.parameter_vector())
+        assert float(u) == pytest.approx(up[0, k], abs=1e-12) and float(d) == pytest.approx(dn[0, k], abs=1e-12)
+    m2 = ShiftMap.from_dict(held.to_dict())
+    np.testing.assert_allclose(m2.parameter_vector(), held.parameter_vector(), rtol=1e-12)
+
+
+def test_upshift_preview_skips_a_burst_by_hand():
+    """An upshift-only horizon of 4 s: a burst 0 → 8 m/s (1 m/s²) straight into a stop shifts up at step 5
+    (mean 5.5 m/s > 5) without it and not at all with it (the fall begins at sample 8: steps 5-7 start within 4 s
+    of it); the downshift threshold stays the map's own (1 m/s)."""
+    v_ref = np.r_[np.linspace(0, 8, 9), np.linspace(8, 0, 9)[1:], np.zeros(3)]
+    vm, a, dt = 0.5 * (v_ref[1:] + v_ref[:-1]), np.diff(v_ref), np.ones(v_ref.size - 1)
+    kw = dict(accel_breakpoints_mps2=(-1.0, 1.0), upshift_speed_mps=(5.0, 5.0), downshift_speed_mps=(1.0, 1.0),
+              preview_speed_mps=(20.0,))
+    plain, burst = ShiftMap(**kw), ShiftMap(**kw, preview_up_time_s=(4.0,))
+    assert burst.has_preview
+    g0 = plain.gear_sequence(vm, a, dt)
+    assert int(np.flatnonzero(g0)[0]) == 5
+    assert np.all(burst.gear_sequence(vm, a, dt) == 0)
+    _, dn = burst.boundary_thresholds(a, 0.0, step_time_to_slowdown_s(vm, a, dt))
+    np.testing.assert_allclose(dn[0], 1.0, atol=1e-12)
+
+
+def test_map_costs_with_braking_hold_equal_a_hand_loop():
+    """MapCosts (compiled) with previews, upshift horizons and braking holds against the shift rule run step by
+    step (gear_sequence with the same braking flags)."""
+    rng = np.random.default_rng(8)
+    v_ref = np.clip(np.r_[0.0, np.cumsum(rng.normal(0, 1.0, 400))], 0, None)
+    v_ref[rng.integers(50, 390, 6)] = 0.0
+    vm, a = 0.5 * (v_ref[1:] + v_ref[:-1]), np.diff(v_ref)
+    n = vm.size
+    braking = (a < -0.3).astype(float)
+    dt, grade, om = np.ones(n), np.zeros(n), rng.uniform(0.5, 1.5, n)
+    bp = (-0.5, 0.5)
+    mc = MapCosts(vm, a, grade, dt, [0, 200], om, bp, 2, braking=braking)
+    C, S = rng.random((2, n)) * 100, rng.random((2, n)) * 10
+    mc.set_costs(C, S)
+    maps = [ShiftMap(bp, (6.0, 7.0), (3.0 + 0.5 * i, 4.0), min_time_in_gear_s=2.0, preview_time_s=(2.0 * i,),
+                     preview_speed_mps=(9.0,), preview_up_time_s=(3.0 * (i % 2),),
+                     brake_floor_speed_mps=(1.5 * i,)) for i in range(4)]
+    obj, _ = mc.evaluate(np.array([mc.vector(m) for m in maps]))
+    for m, o in zip(maps, obj):
+        total = 0.0
+        for a_, b_ in ((0, 200), (200, n)):
+            g = m.gear_sequence(vm[a_:b_], a[a_:b_], 1.0, braking=braking[a_:b_])
+            prev = np.concatenate([[0], g[:-1]])
+            k = np.arange(a_, b_)
+            total += float(np.sum(om[k] * (C[g, k] + (g != prev) * S[g, k])))
+        assert o == pytest.approx(total, rel=1e-12)
+
+
 def test_vecto_rule_on_a_vecto_truck_backward_and_forward():
     """The one VECTO rule on the E2 truck's motor maps: its polygon from the full-load table by hand, the
     backward model's default controls of a VECTO truck are the rule's gears, and the forward simulator runs the

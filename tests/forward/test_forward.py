@@ -104,6 +104,30 @@ def test_two_speed_agrees_when_shifts_take_no_time_and_shift_time_costs_energy(b
     assert v5.forward.status == "ok"  # no gear hunting at 35 km/h
 
 
+def test_braking_hold_in_the_forward_simulator(baseline):
+    """A 35 km/h two-speed rule with a 4 s preview raising its thresholds to 60 km/h downshifts at about 60 km/h
+    while the reference brakes at 0.8 m/s² (the interruption forfeits that regeneration); with a braking floor of
+    15 km/h no downshift while braking (reference deceleration beyond 0.5 m/s², far more than the road load) is
+    above the map's own 35 km/h, downshifts while driving are unchanged, and less energy is used."""
+    pr = _variant(baseline, layout="two-speed")
+    cyc = load_problem_cycle(pr, "vecto_municipal_utility")
+    kw = dict(preview_time_s=(4.0,), preview_speed_mps=(60.0 / 3.6,))
+    free = dataclasses.replace(ShiftMap.at_speed_kmh(35.0), **kw)
+    held = dataclasses.replace(free, brake_floor_speed_mps=(15.0 / 3.6,))
+    out = []
+    for m in (free, held):
+        res = simulate(pr, cyc, shift_map=m)
+        ts = res.timeseries
+        k = np.flatnonzero(np.diff(ts["gear"].to_numpy()) < 0) + 1
+        v_kmh, a_ref = ts["speed_mps"].to_numpy()[k - 1] * 3.6, ts["accel_ref_mps2"].to_numpy()[k]
+        out.append((v_kmh[a_ref < -0.5], v_kmh[a_ref >= 0.0], res.summary["kwh_per_km"]))
+    (brk_free, drv_free, e_free), (brk_held, drv_held, e_held) = out
+    assert brk_free.size > 0 and np.max(brk_free) > 55.0
+    assert brk_held.size > 0 and np.max(brk_held) < 35.5
+    np.testing.assert_allclose(np.sort(drv_held), np.sort(drv_free), atol=1e-6)
+    assert e_held < e_free
+
+
 def test_split_map_drives_the_two_motors(baseline):
     pr = _variant(baseline, layout="dual")
     cyc = load_problem_cycle(pr, "vecto2015_urban_delivery").head(600)
