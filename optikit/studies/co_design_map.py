@@ -170,12 +170,7 @@ class MapConvexModel(ConvexModel):
         w_max = np.asarray(vt.max_motor_speed_rad_s(dl, gear), dtype=float) * (1.0 + 1e-9)
         if a.size and np.any(self._on & (k.omega_rad_s > w_max)):
             bad.append(f"motor '{self.truck_map.driveline.motor.motor.name}' over its maximum speed on the cycle")
-        self._req = self.requirement_fn(ratios)
-        if self._req["top speed overspeed"][0] < 0:
-            bad.append("top speed overspeed")
-        self._limited = self._screen() if not phase_one else np.ones(a.size, bool)
-        self._assemble()
-        return bad
+        return self._finish_build(ratios, bad, phase_one)
 
     def _assemble(self) -> None:
         """The cvxpy problem for the current ratios, weights and set of limited rows."""
@@ -219,15 +214,7 @@ class MapConvexModel(ConvexModel):
         if gen.any():
             ig = np.flatnonzero(gen)
             fam["generating limit"].append(tn[ig] <= s * (k.regen_torque_max_nm[ig] / KW))
-        lim, free = np.flatnonzero(self._limited), np.flatnonzero(~self._limited)
-        self.p = cp.Variable(lim.size, name="battery_power_kw")
-        wj = self.w_rows
-        if lim.size:
-            fam["power balance"].append(self.p >= self._power(lim))
-            fam["battery discharge power"].append(self.p <= sp.c_rate_discharge_per_h * e
-                                                  + z.get("battery discharge power", 0.0) * sp.rated_kw_per_scale)
-            fam["battery charge power"].append(self.p >= -sp.c_rate_charge_per_h * e)
-        self.kwh_per_km = wj[lim] @ self.p + self._power_sum(free, wj) + self.standstill_kwh_per_km
+        lim, free, wj = self._battery_power(fam, z, e)
         chem = self.kwh_per_km
         if self.battery_fit is not None and self.battery_fit.k_per_w > 0:
             c = self.battery_fit.k_per_w * KW  # loss [kW] per kW² of terminal power
@@ -240,22 +227,7 @@ class MapConvexModel(ConvexModel):
                        + cp.multiply((k.linear_generating_w_per_nm - k.omega_rad_s)[free] * onf[free], tn[free]))
                 parts.append(cp.multiply(np.sqrt(c * wj[free]), aff))
             chem = chem + cp.sum_squares(cp.hstack(parts))
-        self._range_con = (sp.range_km * (1.0 + sp.reserve_fraction) * chem
-                           <= sp.soc_window * e + z.get("range", 0.0) * sp.soc_window * sp.battery_max_kwh)
-        fam["range"].append(self._range_con)
-        for name in ("gradeability", "top speed force"):
-            ra, rb = self._req[name]
-            ref = max(abs(ra), 1.0) / KW
-            fam[name].append(ra / KW + (max(rb, 0.0) / KW) * s + z.get(name, 0.0) * ref >= 0)
-        fam["bounds"] += [s >= sp.scale_min, s <= sp.scale_max, e >= sp.battery_min_kwh, e <= sp.battery_max_kwh]
-        if self._fix is not None:
-            fam["bounds"] += [s == float(self._fix[0]), e == float(self._fix[1])]
-        self.cost_keur = sp.component_cost_eur(s, e) / KW
-        self.families = fam
-        cons = [c for f in fam.values() for c in f]
-        ew, cw = self._weights
-        obj = sum(z.values()) if self._phase_one else ew * self.kwh_per_km + cw * self.cost_keur
-        self.problem = cp.Problem(cp.Minimize(obj), cons)
+        self._close_program(fam, z, s, e, chem)
 
     @property
     def fit_report(self) -> dict:

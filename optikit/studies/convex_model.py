@@ -330,10 +330,15 @@ class ConvexModel:
             if a.size and np.max(k.omega_rad_s) > motor.max_speed_rad_s * (1 + 1e-9):
                 bad.append(f"motor '{motor.name}' over its maximum speed on the cycle")
             self._coef.append(k)
+        return self._finish_build(ratios, bad, phase_one)
+
+    def _finish_build(self, ratios, bad: list, phase_one: bool) -> list:
+        """The requirements at ``ratios``, the screen of the limited rows and the program; returns ``bad``
+        (what cannot be met at these ratios whatever the design) with the top-speed check added."""
         self._req = self.requirement_fn(ratios)
         if self._req["top speed overspeed"][0] < 0:
             bad.append("top speed overspeed")
-        self._limited = self._screen() if not phase_one else np.ones(a.size, bool)
+        self._limited = self._screen() if not phase_one else np.ones(self.rows.size, bool)
         self._assemble()
         return bad
 
@@ -399,6 +404,21 @@ class ConvexModel:
         need = np.flatnonzero(~trac if single else np.ones(na, bool))
         if need.size:
             fam["wheel force"].append(wheel[need] >= demand_kn[need])
+        lim, free, wj = self._battery_power(fam, z, e)
+        chem = self.kwh_per_km
+        if sp.resistance_ohm_kwh > 0:  # rint: R(E) p² / V², R = R0 E0 / E (p in kW: R0 E0 1000 p² / (V² E) kW)
+            x = cp.hstack([cp.multiply(np.sqrt(sp.resistance_ohm_kwh * KW * wj[lim]) / sp.ocv_v, self.p),
+                           cp.multiply(np.sqrt(sp.resistance_ohm_kwh * KW * wj[free]) / sp.ocv_v,
+                                       self._power(free))]) if free.size else \
+                cp.multiply(np.sqrt(sp.resistance_ohm_kwh * KW * wj[lim]) / sp.ocv_v, self.p)
+            chem = chem + cp.quad_over_lin(x, e)
+        self._close_program(fam, z, s, e, chem)
+
+    def _battery_power(self, fam: dict, z: dict, e):
+        """The battery power [kW]: an epigraph variable :attr:`p` for the rows near a C-rate limit, the
+        others summed (:meth:`_power_sum`); sets :attr:`kwh_per_km`.  Returns (limited rows, free rows, row
+        energy weights)."""
+        sp = self.space
         lim, free = np.flatnonzero(self._limited), np.flatnonzero(~self._limited)
         self.p = cp.Variable(lim.size, name="battery_power_kw")  # epigraph of the limited steps' power
         wj = self.w_rows
@@ -408,13 +428,12 @@ class ConvexModel:
                                                   + z.get("battery discharge power", 0.0) * sp.rated_kw_per_scale)
             fam["battery charge power"].append(self.p >= -sp.c_rate_charge_per_h * e)
         self.kwh_per_km = wj[lim] @ self.p + self._power_sum(free, wj) + self.standstill_kwh_per_km
-        chem = self.kwh_per_km
-        if sp.resistance_ohm_kwh > 0:  # rint: R(E) p² / V², R = R0 E0 / E (p in kW: R0 E0 1000 p² / (V² E) kW)
-            x = cp.hstack([cp.multiply(np.sqrt(sp.resistance_ohm_kwh * KW * wj[lim]) / sp.ocv_v, self.p),
-                           cp.multiply(np.sqrt(sp.resistance_ohm_kwh * KW * wj[free]) / sp.ocv_v,
-                                       self._power(free))]) if free.size else \
-                cp.multiply(np.sqrt(sp.resistance_ohm_kwh * KW * wj[lim]) / sp.ocv_v, self.p)
-            chem = chem + cp.quad_over_lin(x, e)
+        return lim, free, wj
+
+    def _close_program(self, fam: dict, z: dict, s, e, chem) -> None:
+        """The constraints every truck kind shares (range on the chemical energy ``chem`` [kWh/km], the
+        requirements, the bounds, a fixed design) and the objective; sets :attr:`problem`."""
+        sp = self.space
         self._range_con = (sp.range_km * (1.0 + sp.reserve_fraction) * chem
                            <= sp.soc_window * e + z.get("range", 0.0) * sp.soc_window * sp.battery_max_kwh)
         fam["range"].append(self._range_con)
