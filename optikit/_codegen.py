@@ -18,6 +18,12 @@ writes to a private temporary name that is renamed into place when complete
 file, and the last of two simultaneous compilations of the same source simply
 replaces an identical file.
 
+A source may come as several translation units (a sequence of C texts): they
+are compiled to objects side by side, one compiler process each (the machine's
+cores work at once: the forward simulator's step and its lean twin are two
+units of up to 0.25 MB each), and linked into one library.  Their numbers are
+those of one unit: no link-time optimisation, no ``-ffast-math``.
+
 When no compiler works, :func:`compile_shared` warns (``RuntimeWarning``) and
 returns None; callers then run the same Functions in CasADi's virtual machine.
 """
@@ -40,15 +46,16 @@ __all__ = ["jit_available", "jit_options", "compiler", "cache_dir", "compile_sha
 #: no -ffast-math, so the compiled code gives the virtual machine's numbers).
 COMPILE_FLAGS = ("-O3", "-fPIC", "-shared")
 
-#: Sources longer than this compile with -O1 instead of -O3: a split-map forward step is about 0.5 MB of
-#: straight-line C, which -O3 takes 12 s to compile and -O1 7 s, for the same numbers (no -ffast-math,
-#: no FMA on the baseline x86-64 target: every optimisation level keeps IEEE results). [characters]
+#: Sources (all their units) longer than this compile with -O1 instead of -O3: a split-map forward step is
+#: about 0.5 MB of straight-line C, which -O3 takes 12 s to compile and -O1 7 s as one unit (3.5 s as its two
+#: units side by side), for the same numbers (no -ffast-math, no FMA on the baseline x86-64 target: every
+#: optimisation level keeps IEEE results). [characters]
 LARGE_SOURCE_CHARS = 300_000
 
 
-def compile_flags(code: str) -> tuple[str, ...]:
-    """The flags of one compilation: :data:`COMPILE_FLAGS`, with -O1 for a large source."""
-    if len(code) > LARGE_SOURCE_CHARS:
+def compile_flags(code) -> tuple[str, ...]:
+    """The flags of one compilation: :data:`COMPILE_FLAGS`, with -O1 for a large source (all its units)."""
+    if sum(len(u) for u in _units(code)) > LARGE_SOURCE_CHARS:
         return ("-O1",) + COMPILE_FLAGS[1:]
     return COMPILE_FLAGS
 
@@ -102,18 +109,63 @@ def cache_dir() -> str:
     return d
 
 
-def _library_path(code: str, name: str, cc: str) -> str:
-    digest = hashlib.sha1("\0".join((code, " ".join(compile_flags(code)), cc)).encode()).hexdigest()[:20]
+def _units(code) -> tuple[str, ...]:
+    """The translation units of ``code`` (one C text, or a sequence of them)."""
+    return (code,) if isinstance(code, str) else tuple(code)
+
+
+def _library_path(code, name: str, cc: str) -> str:
+    digest = hashlib.sha1("\0".join((*_units(code), " ".join(compile_flags(code)), cc)).encode()).hexdigest()[:20]
     return os.path.join(cache_dir(), f"{name}_{digest}.so")
 
 
-def compile_shared(code: str, name: str) -> str | None:
+def _run_compilers(cc: str, units: tuple[str, ...], tmp: str) -> None:
+    """Compile ``units`` into the shared library ``tmp``: one process for one unit, else one object per unit
+    compiled side by side and a link.  Raises RuntimeError with the compiler's message."""
+    stem = tmp[:-3]
+    srcs = [f"{stem}_{i}.c" for i in range(len(units))]
+    objs = [f"{stem}_{i}.o" for i in range(len(units))]
+    try:
+        for src, unit in zip(srcs, units):
+            with open(src, "w") as fh:
+                fh.write(unit)
+        flags = compile_flags(units)
+        if len(units) == 1:
+            jobs = [[cc, *flags, "-o", tmp, srcs[0], "-lm"]]
+        else:
+            jobs = [[cc, *[f for f in flags if f != "-shared"], "-c", "-o", o, s] for s, o in zip(srcs, objs)]
+        procs = [subprocess.Popen(j, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for j in jobs]
+        errs = []
+        for proc in procs:
+            try:
+                _, err = proc.communicate(timeout=COMPILE_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+                raise
+            if proc.returncode != 0:
+                errs.append(err.strip()[:500] or f"exit code {proc.returncode}")
+        if errs:
+            raise RuntimeError("; ".join(errs))
+        if len(units) > 1:
+            proc = subprocess.run([cc, "-shared", "-o", tmp, *objs, "-lm"], capture_output=True, text=True,
+                                  timeout=COMPILE_TIMEOUT_S)
+            if proc.returncode != 0:
+                raise RuntimeError(proc.stderr.strip()[:500] or f"exit code {proc.returncode}")
+    finally:
+        for f in (*srcs, *objs):
+            if os.path.exists(f):
+                os.remove(f)
+
+
+def compile_shared(code, name: str) -> str | None:
     """Compile C source ``code`` to a shared library once; return its path.
 
     Parameters
     ----------
     code
-        Complete C source (CasADi's generated code and the caller's loop).
+        Complete C source (CasADi's generated code and the caller's loop), or a sequence of translation
+        units that together make it (compiled side by side, then linked).
     name
         Prefix of the file name (letters, digits, ``_``), e.g. ``'bwd_kernel'``.
 
@@ -135,20 +187,13 @@ def compile_shared(code: str, name: str) -> str | None:
             return lib
         fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(lib)[:-3]}_", suffix=".so", dir=os.path.dirname(lib))
         os.close(fd)
-        src = tmp[:-3] + ".c"
         try:
-            with open(src, "w") as fh:
-                fh.write(code)
-            proc = subprocess.run([cc, *compile_flags(code), "-o", tmp, src, "-lm"], capture_output=True, text=True,
-                                  timeout=COMPILE_TIMEOUT_S)
-            if proc.returncode != 0:
-                raise RuntimeError(proc.stderr.strip()[:500] or f"exit code {proc.returncode}")
+            _run_compilers(cc, _units(code), tmp)
             os.chmod(tmp, 0o755)
             os.replace(tmp, lib)  # atomic: concurrent processes never load a half-written file
         finally:
-            for f in (src, tmp):
-                if os.path.exists(f):
-                    os.remove(f)
+            if os.path.exists(tmp):
+                os.remove(tmp)
         return lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         warnings.warn(f"optikit: compiling '{name}' failed ({exc}); running in CasADi's virtual machine instead "
@@ -156,7 +201,7 @@ def compile_shared(code: str, name: str) -> str | None:
         return None
 
 
-def load_library(code: str, name: str) -> ctypes.CDLL | None:
+def load_library(code, name: str) -> ctypes.CDLL | None:
     """:func:`compile_shared` then load with :mod:`ctypes` (None, with a warning, when either fails).
 
     Functions called through a ``ctypes.CDLL`` release the GIL, so two Python

@@ -563,6 +563,8 @@ def _cycle_function(model: ForwardModel, n: int, full: bool) -> ca.Function:
 # ----------------------------------------------------------------------
 _C_LOOP_TEMPLATE = """
 /* optikit forward simulator: run the generated step over the cycle. */
+/* the full step, in the other translation unit */
+int {full_name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 #define FWD_NX {nx}
 #define FWD_NREF {nref}
 #define FWD_NY {ny}
@@ -649,13 +651,16 @@ class _CLoop:
                 if f.nnz_out(i) != f.numel_out(i):  # pragma: no cover - step_function densifies
                     raise RuntimeError(f"{f.name()} output {i} is sparse")
         self.nx, self.ny, self.nyl = full.numel_out(0), full.numel_out(1), lean.numel_out(1)
-        cg = ca.CodeGenerator("optikit_forward.c", {"with_header": False})
-        cg.add(full)
-        cg.add(lean)
+        # two translation units (the step, and its lean twin with the loop), compiled side by side
+        units = []
+        for f, unit in ((full, "optikit_forward_full.c"), (lean, "optikit_forward_lean.c")):
+            cg = ca.CodeGenerator(unit, {"with_header": False})
+            cg.add(f)
+            units.append(cg.dump())
         sizes = {k: max(getattr(full, k)(), getattr(lean, k)()) for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
-        code = cg.dump() + _C_LOOP_TEMPLATE.format(nx=self.nx, nref=len(REF_ROWS), ny=self.ny, nyl=self.nyl,
-                                                   **sizes)
-        self.lib = load_library(code, "fwd")
+        units[1] += _C_LOOP_TEMPLATE.format(nx=self.nx, nref=len(REF_ROWS), ny=self.ny, nyl=self.nyl,
+                                            full_name=full.name(), **sizes)
+        self.lib = load_library(units, "fwd")
         if self.lib is None:
             return
         self._fn = self.lib.forward_run

@@ -351,3 +351,22 @@ def test_compile_shared_is_keyed_by_code(tmp_path, monkeypatch):
         assert _codegen.compile_shared("this is not C", "unit") is None
     assert any("compiling 'unit' failed" in str(x.message) for x in w)
     assert _codegen.load_library("int f(void) { return 2; }\n", "unit").f() == 2
+
+
+def test_compile_shared_links_translation_units(tmp_path, monkeypatch):
+    """Several units compile side by side into one library (a function defined in one, called from the
+    other: 3 × 7 + 1 = 22), keyed apart from the joined source; a broken unit names the failure, leaves no
+    object behind and gives None."""
+    if not _codegen.jit_available():
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("OPTIKIT_CACHE_DIR", str(tmp_path))
+    units = ("int g(int x) { return 3 * x; }\n", "int g(int x);\nint h(int x) { return g(x) + 1; }\n")
+    lib = _codegen.load_library(units, "units")
+    assert lib.h(7) == 22 and lib.g(7) == 21
+    joined = _codegen.compile_shared("".join(units), "units")
+    assert joined != _codegen.compile_shared(list(units), "units")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        assert _codegen.compile_shared((units[0], "this is not C"), "units") is None
+    assert any("compiling 'units' failed" in str(x.message) for x in w)
+    assert all(name.endswith(".so") for name in os.listdir(tmp_path))  # no source or object left
