@@ -66,6 +66,7 @@ same program, its coefficients from per-speed convex fits of the maps
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import cvxpy as cp
@@ -602,7 +603,9 @@ def _solve(problem: cp.Problem, solver: str, opts: dict):
     opts.setdefault("use_quad_obj", False)
     data, chain, inverse = problem.get_problem_data(solver, solver_opts=opts)
     raw = chain.solve_via_data(problem, data, False, False, opts)
-    problem.unpack_results(raw, chain, inverse)
+    with warnings.catch_warnings():  # an inaccurate solution is the status 'optimal-inaccurate' of the result
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+        problem.unpack_results(raw, chain, inverse)
     primal, dual = solver_gap(raw)
     return primal, dual, problem.status, problem.solver_stats
 
