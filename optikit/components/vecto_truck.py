@@ -289,10 +289,20 @@ def _with_ratio(stage, ratio):
 
 
 def driveline_with_ratios(dl: VectoDriveline, total_ratios, torque_scale=1.0) -> VectoDriveline:
-    """The driveline with the given total ratios (one per gear; symbols allowed) and motor count × ``torque_scale``."""
+    """The driveline with the given total ratios (one per gear; symbols allowed) and motor count × ``torque_scale``.
+
+    Fewer ratios than gears keep the first gears (a single ratio: the first gear's loss map at that ratio,
+    the E2 single-speed reference of docs/study-gearbox.md).  More ratios than the gearbox file has gears
+    raise :class:`~optikit.errors.ConfigError`: a gear without a loss map has no physics (a gearbox file
+    listing more gears is the remedy, e.g. ``generic_e2/AMT_3speed_derived.vgbx``).
+    """
     total_ratios = list(total_ratios)
     motor = dataclasses.replace(dl.motor, count=dl.motor.count * torque_scale)
     if dl.variable_stage == "gear":
+        if len(total_ratios) > len(dl.gears):
+            raise ConfigError(f"{len(total_ratios)} gear ratios for a VECTO gearbox of {len(dl.gears)} gears: "
+                              "each gear needs its loss map; give a gearbox file with that many gears (e.g. "
+                              "optikit/data/vecto/generic_e2/BEV_ENG_3speed_derived.vecto, three gears)")
         fixed = dl.motor.stage.ratio * dl.axle.ratio
         gears = tuple(_with_ratio(g, r / fixed) for g, r in zip(dl.gears, total_ratios))
         return dataclasses.replace(dl, motor=motor, gears=gears)

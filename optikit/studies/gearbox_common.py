@@ -37,6 +37,12 @@ def gearbox_problem(problem: Problem, ratios=None, n_gears: int | None = None) -
         raise ConfigError("a gearbox study needs powertrain.layout 'single' or 'two-speed', got 'dual'",
                           problem.source or None)
     G = len(ratios) if ratios is not None else (n_gears or pt.n_gears)
+    vecto = getattr(problem, "vecto", None)
+    if vecto is not None and vecto.driveline.gears and G > len(vecto.driveline.gears):
+        raise ConfigError(f"field 'study.n_gears': {G} gears on a VECTO truck whose gearbox file has "
+                          f"{len(vecto.driveline.gears)} (each gear needs its loss map); allowed: 1 to "
+                          f"{len(vecto.driveline.gears)}, or a job whose gearbox lists {G} gears (the E2 with three: "
+                          "optikit/data/vecto/generic_e2/BEV_ENG_3speed_derived.vecto)", problem.source or None)
     if ratios is None:
         r = list(pt.gear_ratios)[:G]
         while len(r) < G:

@@ -12,12 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optikit.backward.api import load_problem_cycle
+from optikit.backward.api import load_problem_cycle, simulate
 from optikit.backward.model import BackwardModel
+from optikit.components import vecto_truck as vt
 from optikit.config import load_problem
+from optikit.errors import ConfigError
 from optikit.data.vecto import GENERIC_E2_JOB
 from optikit.methods.dp import gear_dp_n
 from optikit.studies.base import run_study
+from optikit.studies.gearbox_common import gearbox_problem
 
 ROOT = Path(__file__).resolve().parents[2]
 E2 = GENERIC_E2_JOB.parent
@@ -173,3 +176,43 @@ def test_three_gear_dp_equals_brute_force_on_e2_costs(problem3, head):
         assert r.cost_j == pytest.approx(ref[0], rel=1e-12)
         by_hand = sum(c[g][k] for k, g in enumerate(r.gears)) + e_s * r.n_shifts
         assert by_hand == pytest.approx(ref[0], rel=1e-12)
+
+
+def test_more_gears_than_the_gearbox_file_is_an_input_error():
+    """The two-gear E2 asked for three gears raised nothing before and gave gear 3 no loss map (NaN)."""
+    e2 = load_problem(ROOT / "problems" / "vecto_e2_two_speed.toml")
+    with pytest.raises(ConfigError, match="study.n_gears.*3 gears on a VECTO truck whose gearbox file has 2"):
+        gearbox_problem(e2, n_gears=3)
+    with pytest.raises(ConfigError, match="3 gear ratios for a VECTO gearbox of 2 gears"):
+        vt.driveline_with_ratios(e2.vecto.driveline, [20.0, 14.0, 10.0])
+    one = vt.driveline_with_ratios(e2.vecto.driveline, [8.54])  # the single-speed reference: gear 1's map
+    assert one.n_gears == 1 and Path(one.gears[0].source).name == "Gear_1.vtlm"
+    assert one.total_ratios[0] == pytest.approx(8.54, rel=1e-12)
+
+
+# --- the three-speed study on a short head, against the two-speed and single-speed E2 designs -------
+
+def test_three_speed_e2_study_on_a_head(problem3, head):
+    three = run_study(problem3.replace(study={**problem3.study, **FAST}), [head])
+    assert three.status == "optimal"
+    d = three.details
+    r = [three.design[k] for k in ("gear_ratio", "gear_ratio_2", "gear_ratio_3")]
+    assert r[0] >= r[1] >= r[2] and all(5.0 - 1e-9 <= x <= 25.0 + 1e-9 for x in r)
+    assert d["dp_bound"]["kwh_per_km"] <= d["single_speed"]["kwh_per_km"] + 1e-12
+    e2 = load_problem(ROOT / "problems" / "vecto_e2_two_speed.toml")
+    two = run_study(e2.replace(study={**e2.study, **FAST}), [load_problem_cycle(e2, "vecto_urban_delivery").head(300)])
+    assert two.status == "optimal"
+    # the same single-speed problem (the first gear's map): the same single-speed optimum
+    assert d["single_speed"]["kwh_per_km"] == pytest.approx(two.details["single_speed"]["kwh_per_km"], rel=1e-9)
+    # the study's DP costs every gear through the first gear's map: two of three gears on a grid that holds
+    # the two-speed optimum's neighbourhood can do no worse than the two-speed DP bound
+    assert d["dp_bound"]["kwh_per_km"] <= two.details["dp_bound"]["kwh_per_km"] * (1 + 1e-3)
+    # the map's per-cycle figure by hand: the backward model driven by the map on the 3-gear E2, plus 5 kJ a shift
+    keys = ("gear_ratio", "gear_ratio_2", "gear_ratio_3")
+    b = simulate(gearbox_problem(problem3, r), head, params=dict(zip(keys, r)), shift_map=three.shift_map)
+    g = b.timeseries["ctrl_gear"].to_numpy()
+    shifts = int(np.count_nonzero(g != np.concatenate([[0.0], g[:-1]])))
+    assert set(np.unique(g)) <= {0.0, 1.0, 2.0}
+    j = (b.summary["energy_kwh"] + 5000.0 * shifts / 3.6e6) / b.summary["distance_km"]
+    assert three.per_cycle[0]["kwh_per_km"] == pytest.approx(j, rel=1e-9)
+    assert three.per_cycle[0]["shifts"] == shifts
