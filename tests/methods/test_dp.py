@@ -1,6 +1,5 @@
 """The G-gear DP against brute force (every gear sequence enumerated, the shift rule's timing by hand)."""
 
-import itertools
 
 import numpy as np
 import pytest
@@ -11,28 +10,11 @@ from optikit.config import load_problem
 from optikit.methods.dp import GearDP, gear_dp_n
 
 from pathlib import Path
+from brute_force import best_gear_sequence  # tests/brute_force.py
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _brute(c, s, dt, e_s, t_min, gear0=0):
-    """min over every sequence of G gears of Σ c[g_k, k] + Σ_shifts (e_s + s[g_k, k]), shifts only after t_min."""
-    G, n = len(c), len(c[0])
-    best = (np.inf, None)
-    for seq in itertools.product(range(G), repeat=n):
-        g, t_in, cost = gear0, np.inf, 0.0
-        for k in range(n):
-            if seq[k] != g:
-                if t_in < t_min - 1e-9:
-                    cost = np.inf
-                    break
-                g, t_in = seq[k], 0.0
-                cost += e_s + s[g][k]
-            cost += c[g][k]
-            t_in += dt[k]
-        if cost < best[0]:
-            best = (cost, seq)
-    return best
 
 
 @pytest.mark.parametrize("G,seed", [(2, s) for s in range(12)] + [(3, s) for s in range(16)])
@@ -46,7 +28,7 @@ def test_dp_equals_brute_force(G, seed):
     dt = rng.choice([0.5, 1.0, 2.0], n) if seed % 2 else np.ones(n)
     e_s, t_min = float(rng.choice([0.0, 0.1, 0.5])), float(rng.choice([0.0, 1.0, 2.0, 3.0]))
     gear0 = int(rng.integers(0, G))
-    ref = _brute(c, s, dt, e_s, t_min, gear0)
+    ref = best_gear_sequence(c, s, dt, e_s, t_min, gear0)
     dp = GearDP(dt, t_min, e_s, gear0=gear0, n_gears=G)
     r = dp.solve_n(c, s)
     v = dp.values_n([np.vstack([x, x]) for x in c], s)
@@ -86,7 +68,7 @@ def test_dp_on_backward_costs_of_a_short_cycle():
     c = [r[sl] for r in rows]
     dt = cyc.steps()["dt_s"][sl]
     s = [np.zeros(7)] * 3
-    ref = _brute(c, s, dt, 5000.0, 2.0)
+    ref = best_gear_sequence(c, s, dt, 5000.0, 2.0)
     r = gear_dp_n(c, dt, shift_energy_j=5000.0, min_time_in_gear_s=2.0)
     assert np.isfinite(ref[0])
     assert r.cost_j == pytest.approx(ref[0], rel=1e-12)

@@ -3,7 +3,6 @@ step's axle and gearbox losses by hand from the .vtlm files, the G = 3 gear DP o
 energies against brute force, and the three-speed gearbox study on a short cycle head against the two-speed
 and single-speed designs of the same truck."""
 
-import itertools
 import json
 import math
 import re
@@ -21,6 +20,7 @@ from optikit.data.vecto import GENERIC_E2_JOB
 from optikit.methods.dp import gear_dp_n
 from optikit.studies.base import run_study
 from optikit.studies.gearbox_common import gearbox_problem
+from brute_force import best_gear_sequence  # tests/brute_force.py
 
 ROOT = Path(__file__).resolve().parents[2]
 E2 = GENERIC_E2_JOB.parent
@@ -137,24 +137,6 @@ def test_one_step_axle_and_gearbox_losses_by_hand(problem3, head):
 
 # --- the G = 3 DP on the E2's exact per-step energies against brute force ---------------------------
 
-def _brute(c, dt, e_s, t_min):
-    """min over every gear sequence (from gear 1) of Σ c[g_k, k] + e_s per shift, shifts only after t_min."""
-    G, n = len(c), len(c[0])
-    best = (np.inf, None)
-    for seq in itertools.product(range(G), repeat=n):
-        g, t_in, cost = 0, np.inf, 0.0
-        for k in range(n):
-            if seq[k] != g:
-                if t_in < t_min - 1e-9:
-                    cost = np.inf
-                    break
-                g, t_in = seq[k], 0.0
-                cost += e_s
-            cost += c[g][k]
-            t_in += dt[k]
-        if cost < best[0]:
-            best = (cost, seq)
-    return best
 
 
 def test_three_gear_dp_equals_brute_force_on_e2_costs(problem3, head):
@@ -170,7 +152,7 @@ def test_three_gear_dp_equals_brute_force_on_e2_costs(problem3, head):
     sl = slice(starts[0], starts[0] + 8)
     c = [x[sl] for x in e]
     for e_s, t_min in ((5000.0, 2.0), (0.0, 0.0), (2000.0, 3.0)):
-        ref = _brute(c, dt[sl], e_s, t_min)
+        ref = best_gear_sequence(c, np.zeros_like(c), dt[sl], e_s, t_min)
         r = gear_dp_n(c, dt[sl], shift_energy_j=e_s, min_time_in_gear_s=t_min)
         assert np.isfinite(ref[0])
         assert r.cost_j == pytest.approx(ref[0], rel=1e-12)
