@@ -302,10 +302,8 @@ class MapCosts:
             objs.append(out[0::2])
             cnts.append(out[1::2])
         obj = np.mean(objs, axis=0)
-        out = np.empty(2 * m)
-        out[1::2] = cnts[0]
         obj = np.where(obj > 0.5 * INFEASIBLE_COST * float(np.max(self.omega, initial=0.0)), np.inf, obj)
-        res = (obj, out[1::2])
+        res = (obj, cnts[0])  # the shift count of the first view (the one that gives the gears)
         return (*res, g.reshape(m, self.n).round().astype(np.int8)) if gears else res
 
     def _level_weights(self, P) -> np.ndarray:

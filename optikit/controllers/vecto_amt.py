@@ -96,6 +96,7 @@ import ctypes
 import functools
 import math
 from dataclasses import dataclass, fields
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -231,11 +232,6 @@ class VectoAMTShift:
     def parameter_vector(self) -> np.ndarray:
         """The strategy's numbers as one vector (the forward simulator's compiled step takes it as an input)."""
         return np.array([float(getattr(self, f.name)) for f in fields(self) if f.name != "name"])
-
-    def unpack(self, vec) -> dict:
-        """The :meth:`parameter_vector` (numbers or a CasADi vector) by field name."""
-        names = [f.name for f in fields(self) if f.name != "name"]
-        return {n: vec[i] for i, n in enumerate(names)}
 
     # --- backward use --------------------------------------------------------------------------------
     def gears_for(self, model, cycle, params: dict | None = None, ctrl: np.ndarray | None = None) -> np.ndarray:
@@ -608,7 +604,7 @@ def _step_function(n_gears: int, n_poly: int, gear_range: int) -> ca.Function:
     d = ca.SX.sym("d", len(GEAR_INPUTS) * G + len(STEP_INPUTS))
     q = ca.SX.sym("q", len(_STRATEGY_NUMBERS) + 2 * n_poly + len(_POLY_SCALARS))
     vals = {n: q[i] for i, n in enumerate(_STRATEGY_NUMBERS)}
-    s = _SymbolicStrategy(allowed_gear_range=gear_range, **vals)
+    s = SimpleNamespace(allowed_gear_range=gear_range, **vals)  # the strategy's numbers as symbols
     o = len(_STRATEGY_NUMBERS)
     poly = {"w": [q[o + i] for i in range(n_poly)], "t": [q[o + n_poly + i] for i in range(n_poly)],
             **{k: q[o + 2 * n_poly + j] for j, k in enumerate(_POLY_SCALARS)}}
@@ -619,29 +615,6 @@ def _step_function(n_gears: int, n_poly: int, gear_range: int) -> ca.Function:
     new, _ = vecto_step(s, poly, st, xs, inp, G)
     return ca.Function("vecto_rule_step", [x, d, q], [ca.vertcat(*[new[k] for k in STATE])], ["x", "d", "q"],
                        ["x_next"])
-
-
-@dataclass(frozen=True)
-class _SymbolicStrategy:
-    """The strategy's numbers as symbols (the compiled step takes them as inputs)."""
-
-    allowed_gear_range: int
-    time_between_shifts_s: object = None
-    downshift_after_upshift_s: object = None
-    upshift_after_downshift_s: object = None
-    shift_time_s: object = None
-    rating_factor: object = None
-    downshift_speed_factor: object = None
-    downshift_min_speed_factor: object = None
-    upshift_speed_factor: object = None
-    polygon_torque_margin: object = None
-    polygon_torque_top: object = None
-    target_speed_brake_norm: object = None
-    min_speed_after_interruption_kmh: object = None
-    recuperation_stay_share: object = None
-    start_speed_mps: object = None
-    start_accel_mps2: object = None
-    start_torque_reserve: object = None
 
 
 _C_LOOP = """
