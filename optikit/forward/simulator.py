@@ -121,6 +121,7 @@ from optikit.controllers import (PREVIEW_LEVELS_MPS, ShiftMap, SplitMap, VectoAM
 from optikit.errors import ConfigError
 from optikit.forward.driver import DriverSettings, check_loop_stability
 from optikit.nonsmooth import clip, current_eps, fabs, fmax, where_positive
+from optikit.units import KMH_PER_MPS
 from optikit.data.cycle import Cycle
 from optikit.backward.api import load_problem_cycle
 
@@ -202,6 +203,8 @@ class ForwardModel:
         #: Carried state: the simulator's rows, then the backward model's thermal rows (``model_<row>``).
         self.state_rows = STATE_ROWS + tuple(f"model_{n}" for n in self.backward.state_rows[1:])
         self.state_index = {n: i for i, n in enumerate(self.state_rows)}
+        #: Per row of the backward model's state, its row in the carried state (``soc``, then ``model_<row>``).
+        self.model_rows = tuple(n if n == "soc" else f"model_{n}" for n in self.backward.state_rows)
 
     # ------------------------------------------------------------------
     @property
@@ -256,14 +259,16 @@ class ForwardModel:
         hold = (1.0 - ref_moving) * (1.0 - where_positive(v - D["hold_speed_mps"], 1.0, 0.0))
         v_m = (1.0 - hold) * fmax(v + 0.5 * dt * S["accel_prev_mps2"], 0.0)
 
+        x_model = ca.vertcat(*[S[n] for n in self.model_rows])
+
         # --- gear (several gears): the shift controller, traction interrupted during a shift
         gear_state = {}
         if bm.multi_speed:
             sm = self.shift_map
             busy = where_positive(S["shift_remaining_s"] - 1e-9, 1.0, 0.0)
             if isinstance(sm, VectoAMTShift):
-                gear, shifted, t_in_next, rem, gear_state = self._vecto_rule_gear(S, sm, busy, v, vr_mid, a_ref,
-                                                                                  grade, ref_moving, dt, p)
+                gear, shifted, t_in_next, rem, gear_state = self._vecto_rule_gear(S, x_model, sm, busy, v, vr_mid,
+                                                                                  a_ref, grade, ref_moving, dt, p)
             else:
                 f = sm.unpack(shv, sm.n_breakpoints, sm.n_boundaries)
                 t_lev = [ref[3 + j] for j in range(len(PREVIEW_LEVELS_MPS))] if sm.has_preview else None
@@ -283,7 +288,6 @@ class ForwardModel:
             rem_next = 0.0 * v
 
         # --- what the pedal commands at ±1
-        x_model = ca.vertcat(*[S[n if n == "soc" else f"model_{n}"] for n in bm.state_rows])
         f_env = bm.envelope_force_n(v_m, gear, p, x=x_model)
         f_bmax = vehicle.max_brake_force_n(truck, mass)
 
@@ -303,7 +307,7 @@ class ForwardModel:
 
         # --- controls of the powertrain: the backward model's defaults, the gear, the split map, and no
         # regeneration while the gearbox shifts (the friction brakes take it all)
-        c = {n: float(x) + 0.0 * v for n, x in zip(CTRL_ROWS, bm.default_controls(1)[:, 0])}
+        c = self._default_controls(v)
         c["gear"] = gear
         c["regen_enable"] = 1.0 - shifting
         if bm.dual and self.split_map is not None:
@@ -380,7 +384,11 @@ class ForwardModel:
         })
         return x_next, y
 
-    def _vecto_rule_gear(self, S, sm, busy, v, vr_mid, a_ref, grade, ref_moving, dt, p):
+    def _default_controls(self, v) -> dict:
+        """The backward model's default controls by :data:`CTRL_ROWS` name, as expressions of the step (``v``). [-]"""
+        return {n: float(x) + 0.0 * v for n, x in zip(CTRL_ROWS, self.backward.default_controls(1)[:, 0])}
+
+    def _vecto_rule_gear(self, S, x_model, sm, busy, v, vr_mid, a_ref, grade, ref_moving, dt, p):
         """VECTO's shift rule (:func:`optikit.controllers.vecto_amt.vecto_step`, the step the backward model
         runs over a cycle) on the truck's present speed: each gear's operating point from the powertrain's own
         physics at the reference demand (the dry runs), the start gear engaged at standstill without an
@@ -393,14 +401,13 @@ class ForwardModel:
         bm = self.backward
         G = bm.n_gears
         P, truck, rear, front, mass = bm.parameter_sets(p)
-        x_gear = ca.vertcat(*[S[n if n == "soc" else f"model_{n}"] for n in bm.state_rows])
         moving = fmax(ref_moving, where_positive(v - 1e-3, 1.0, 0.0))
         outs = []
         for g in range(G):
-            cg = {n: float(x) + 0.0 * v for n, x in zip(CTRL_ROWS, bm.default_controls(1)[:, 0])}
+            cg = self._default_controls(v)
             cg["gear"] = 0.0 * v + g
             f_dem = ref_moving * bm.wheel_force_demand_n(vr_mid, a_ref, grade, p, float(g))
-            _, og = bm.powertrain_response(x_gear, v, f_dem, dt, ref_moving, ca.vertcat(*[cg[n] for n in CTRL_ROWS]),
+            _, og = bm.powertrain_response(x_model, v, f_dem, dt, ref_moving, ca.vertcat(*[cg[n] for n in CTRL_ROWS]),
                                            p)
             outs.append(og)
         poly = vecto_amt.polygon(sm, rear.motor)
@@ -498,8 +505,8 @@ class ForwardModel:
             x0[sidx["gear"]] = self.backward.n_gears - 1
         x0[sidx["time_s"]] = inputs.time_s[0]
         xm = self.backward.initial_state(params)
-        for j, n in enumerate(self.backward.state_rows):
-            x0[sidx[n if n == "soc" else f"model_{n}"]] = xm[j]
+        for n, value in zip(self.model_rows, xm):
+            x0[sidx[n]] = value
         return x0
 
     def run(self, cycle, *, params: dict | None = None, driver: DriverSettings | None = None, dt_s: float = 0.1,
@@ -826,14 +833,12 @@ class ForwardResult:
         summary = {
             **energy_summary(integrals, S["distance_m"], duration, model.problem.battery.usable_energy_kwh,
                              int(round(S["limit_steps"])), S["soc"],
-                             thermal_summary(model.backward.state_rows,
-                                             [S[n if n == "soc" else f"model_{n}"]
-                                              for n in model.backward.state_rows])),
-            "speed_error_max_kmh": S["error_max_mps"] * 3.6,
-            "speed_error_rms_kmh": math.sqrt(max(S["error_sq_int_m2_s"], 0.0) / duration) * 3.6
+                             thermal_summary(model.backward.state_rows, [S[n] for n in model.model_rows])),
+            "speed_error_max_kmh": S["error_max_mps"] * KMH_PER_MPS,
+            "speed_error_rms_kmh": math.sqrt(max(S["error_sq_int_m2_s"], 0.0) / duration) * KMH_PER_MPS
             if duration > 0 else 0.0,
             "time_outside_2kmh_s": S["time_outside_s"],
-            "speed_error_max_off_limit_kmh": S["error_max_free_mps"] * 3.6,
+            "speed_error_max_off_limit_kmh": S["error_max_free_mps"] * KMH_PER_MPS,
             "limit_stretches": stretches,
             "limit_time_s": S["limit_steps"] * inputs.dt_s,
             "diverged_at_s": div if diverged else None,
