@@ -95,9 +95,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from optikit.controllers.common import as_tuple, pwl_weights, read_fields
+from optikit.controllers.common import as_tuple, pwl_interp, pwl_weights, read_fields
 from optikit.errors import ConfigError
-from optikit.units import MPS_PER_KMH
+from optikit.units import KMH_PER_MPS, MPS_PER_KMH
 
 __all__ = ["ShiftMap", "MIN_TIME_IN_GEAR_S", "shift_decision", "gear_sequences", "regen_enable_from_gears",
            "gear_indicator", "time_to_slowdown_s", "step_time_to_slowdown_s", "preview_time_to_level",
@@ -181,7 +181,7 @@ def step_time_to_slowdown_s(speed_mps, accel_mps2, dt_s, braking=None) -> np.nda
 def preview_time_to_level(level_mps, times_to_levels):
     """``T(L)`` at the level ``level_mps``: the tabulated times (one per :data:`PREVIEW_LEVELS_MPS`)
     interpolated linearly, held at the ends (floats, arrays or CasADi symbols). [s]"""
-    return sum(w * t for w, t in zip(pwl_weights(level_mps, PREVIEW_LEVELS_MPS), times_to_levels))
+    return pwl_interp(level_mps, PREVIEW_LEVELS_MPS, times_to_levels)
 
 
 def preview_thresholds(up, down, time_to_level, preview_time_s, preview_speed_mps, preview_up_time_s=0.0):
@@ -408,9 +408,7 @@ class ShiftMap:
         object.__setattr__(self, "accel_breakpoints_mps2", as_tuple(self.accel_breakpoints_mps2))
         object.__setattr__(self, "upshift_speed_mps", _boundary_rows(self.upshift_speed_mps, "upshift speeds"))
         object.__setattr__(self, "downshift_speed_mps", _boundary_rows(self.downshift_speed_mps, "downshift speeds"))
-        gg = as_tuple(self.grade_gain_mps) if len(np.atleast_1d(self.grade_gain_mps)) else ()
-        object.__setattr__(self, "grade_gain_mps", gg or (0.0,) * len(self.upshift_speed_mps))
-        for f in _PER_BOUNDARY:
+        for f in ("grade_gain_mps", *_PER_BOUNDARY):
             pv = as_tuple(getattr(self, f)) if len(np.atleast_1d(getattr(self, f))) else ()
             object.__setattr__(self, f, pv or (0.0,) * len(self.upshift_speed_mps))
         object.__setattr__(self, "min_time_in_gear_s", float(self.min_time_in_gear_s))
@@ -440,8 +438,8 @@ class ShiftMap:
                 if d > u:
                     raise ConfigError(
                         f"shift map '{self.name}': thresholds overlap at breakpoint {i} "
-                        f"(a = {a[i]:g} m/s²){where}: downshift {d * 3.6:.2f} km/h > upshift {u * 3.6:.2f} km/h",
-                        source)
+                        f"(a = {a[i]:g} m/s²){where}: downshift {d * KMH_PER_MPS:.2f} km/h > upshift "
+                        f"{u * KMH_PER_MPS:.2f} km/h", source)
             if not math.isfinite(self.grade_gain_mps[b]):
                 raise ConfigError(f"shift map '{self.name}': grade gain{where} must be finite", source)
         for f in _PER_BOUNDARY:

@@ -18,6 +18,7 @@ import numpy as np
 from optikit.controllers.common import as_tuple, nearest_indicators, pwl_weights, read_fields
 from optikit.errors import ConfigError
 from optikit.nonsmooth import fabs, where_positive
+from optikit.units import KMH_PER_MPS, MPS_PER_KMH
 
 __all__ = ["SplitMap", "MODE_BOTH", "MODE_FRONT", "MODE_REAR"]
 
@@ -75,7 +76,7 @@ class SplitMap:
         if not np.all(np.isfinite(s)) or s.min() < 0.0 or s.max() > 1.0:
             i, j = (int(k) for k in np.unravel_index(np.nanargmax(np.abs(np.nan_to_num(s, nan=9) - 0.5)), s.shape))
             raise ConfigError(f"split map '{self.name}': front_share {float(s[i, j]):g} at row {i}, column {j} "
-                              f"(force {f[i]:g} N, speed {v[j] * 3.6:g} km/h) is outside [0, 1]", source)
+                              f"(force {f[i]:g} N, speed {v[j] * KMH_PER_MPS:g} km/h) is outside [0, 1]", source)
         if not np.isin(m, (MODE_BOTH, MODE_FRONT, MODE_REAR)).all():
             raise ConfigError(f"split map '{self.name}': mode values must be 0 (both), 1 (front), 2 (rear)", source)
 
@@ -171,7 +172,7 @@ class SplitMap:
         return cls(**read_fields(data, source, "split_map", {
             "name": ("name", str, None),
             "force_breakpoints_n": ("force_breakpoints_n", list, None),
-            "speed_breakpoints_kmh": ("speed_breakpoints_mps", list, 1 / 3.6),
+            "speed_breakpoints_kmh": ("speed_breakpoints_mps", list, MPS_PER_KMH),
             "front_share": ("front_share", "table", None),
             "mode": ("mode", "table", None),
         }))
@@ -180,7 +181,7 @@ class SplitMap:
         return {
             "name": self.name,
             "force_breakpoints_n": list(self.force_breakpoints_n),
-            "speed_breakpoints_kmh": [v * 3.6 for v in self.speed_breakpoints_mps],
+            "speed_breakpoints_kmh": [v * KMH_PER_MPS for v in self.speed_breakpoints_mps],
             "front_share": [list(r) for r in self.front_share],
             "mode": [list(r) for r in self.mode],
         }
