@@ -502,11 +502,7 @@ def _forward_python(env2, g_step, ds, infeasible, stall2, s_grid, a_scalar, labe
             vk = math.sqrt(wk)
             a0s = a_scalar(vk, g)
             if wk == 0.0 and a0s <= 0.0:
-                raise CycleError(
-                    f"the truck stalls at {s_grid[k]:.0f} m on grade {g * 100:g} %: "
-                    f"traction allows {a0s:.3g} m/s² at standstill",
-                    label,
-                )
+                _raise_loop_error(2, (k, vk, g, a0s), s_grid, label)
             wp = wk + 2.0 * a0s * h
             if wp < 0.0:
                 wp = 0.0
@@ -517,17 +513,14 @@ def _forward_python(env2, g_step, ds, infeasible, stall2, s_grid, a_scalar, labe
                 w[k] = env2[k]
                 break
             if wn < stall2 and a0s < 0.0 and env2[k] >= stall2:
-                raise CycleError(
-                    f"the truck stalls at {s_grid[k]:.0f} m on grade {g * 100:g} %: "
-                    f"its traction cannot hold {STALL_SPEED_MPS * KMH_PER_MPS:g} km/h there",
-                    label,
-                )
+                _raise_loop_error(3, (k, math.sqrt(wn) if wn > 0.0 else 0.0, g, a0s), s_grid, label)
             w[k] = wn if wn > 0.0 else 0.0
     return w
 
 
-def _raise_loop_error(code: int, err: np.ndarray, s_grid: np.ndarray, label: str) -> None:
-    """The CycleError of the compiled loop's error ``code`` (the Python loop's messages)."""
+def _raise_loop_error(code: int, err, s_grid: np.ndarray, label: str) -> None:
+    """The CycleError of a loop error ``code`` (compiled or Python loop) at ``err = (k, v, grade, a)``: 1 a
+    non-finite acceleration limit, 2 no traction at standstill, 3 the truck cannot hold the stall speed."""
     k, v, g, a = int(err[0]), float(err[1]), float(err[2]), float(err[3])
     if code == 1:
         raise CycleError(f"acceleration limit is {a} at {v:g} m/s on grade {g * 100:g} %; it must be finite", label)
@@ -705,7 +698,7 @@ def profile_to_cycle(
             if a_tr < a or not math.isfinite(a_tr):
                 a = a_tr
         if not math.isfinite(a):
-            raise CycleError(f"acceleration limit is {a} at {v:g} m/s on grade {g * 100:g} %; it must be finite", label)
+            _raise_loop_error(1, (0, v, g, a), s_grid, label)
         return a
 
     # --- forward pass -----------------------------------------------------------
