@@ -308,18 +308,15 @@ class BackwardModel:
     def road_load_terms_n(self, v, grade, p, dv=0.0) -> dict:
         """Air drag, rolling and slope forces at speed ``v`` on ``grade`` (``dv``: the interval's speed change). [N]
 
-        The thesis truck: eqs 2.1-2.3.  A VECTO truck: its effective drag area and VECTO's interval
-        average of the drag (:func:`optikit.components.vecto_truck.air_drag_force_n`), ``m g RRC cos θ``,
-        ``m g sin θ``.
+        Rolling and slope: eqs 2.1 and 2.3 for every truck.  Air drag: eq 2.2 (thesis truck), or a VECTO
+        truck's effective drag area and VECTO's interval average of the drag
+        (:func:`optikit.components.vecto_truck.air_drag_force_n`).
         """
         P, truck, rear, front, mass = self.parameter_sets(p)
-        if self.vecto is None:
-            return {"air": vehicle.aero_force_n(truck, v), "rolling": vehicle.rolling_force_n(truck, grade, mass),
-                    "grade": vehicle.grade_force_n(truck, grade, mass)}
-        road = self.vecto.road
-        return {"air": vt.air_drag_force_n(road, P["cd_a_m2"], P["air_density_kg_m3"], v, dv),
-                "rolling": vt.rolling_force_n(P["rolling_resistance"], mass, truck.gravity_mps2, grade),
-                "grade": vt.grade_force_n(mass, truck.gravity_mps2, grade)}
+        air = (vehicle.aero_force_n(truck, v) if self.vecto is None
+               else vt.air_drag_force_n(self.vecto.road, P["cd_a_m2"], P["air_density_kg_m3"], v, dv))
+        return {"air": air, "rolling": vehicle.rolling_force_n(truck, grade, mass),
+                "grade": vehicle.grade_force_n(truck, grade, mass)}
 
     def road_load_force_n(self, v, grade, p, dv=0.0):
         """Sum of :meth:`road_load_terms_n`. [N]"""

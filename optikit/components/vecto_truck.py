@@ -28,7 +28,8 @@ Road load (``docs/vecto_models.md`` §1-3)
   ``F = ρ/2 · C_dA_eff(v̄) (v̄² + Δv²/4)`` (:func:`air_drag_force_n`).
 * Rolling ``m g RRC cos θ`` with VECTO's load-dependent total RRC (computed
   once, ``VectoVehicle.total_rrc``), zero at standstill (the model's ``moving``
-  flag); slope ``m g sin θ``; VECTO's gravity 9.80665 m/s².
+  flag); slope ``m g sin θ``; VECTO's gravity 9.80665 m/s² (both the thesis's eqs 2.1 and 2.3,
+  :mod:`optikit.components.vehicle`).
 * Rotating masses as translating masses: wheels ``Σ J_wheel / r_w²`` (per-wheel
   inertia × tyres per axle), the gearbox ``J_gbx (i_axle / r_w)²`` and the
   motors' rotors ``count · J_rotor (GR_g / r_w)²`` in gear ``g``
@@ -77,12 +78,12 @@ from optikit.components import battery_map, loss_map as lm, motor_map as mm
 from optikit.components.interp import Table1D, interp1
 from optikit.config import MotorThermal
 from optikit.errors import ConfigError
-from optikit.nonsmooth import fmin, sqrt
+from optikit.nonsmooth import fmin
 from optikit.units import KMH_PER_MPS
 
 __all__ = [
     "CROSS_WIND_SETS", "cross_wind_parameter_set", "cross_wind_tables", "VectoRoad", "VectoDriveline", "VectoTruck",
-    "vecto_truck_from_job", "drag_area_m2", "air_drag_force_n", "rolling_force_n", "grade_force_n",
+    "vecto_truck_from_job", "drag_area_m2", "air_drag_force_n",
     "equivalent_mass_kg", "gear_indicators", "driveline_with_ratios", "motor_speed_rad_s",
     "backward_chain", "forward_wheel_torque_nm", "scaled_battery", "AIR_DENSITY_KG_M3", "GRAVITY_MPS2",
 ]
@@ -219,23 +220,6 @@ def air_drag_force_n(road: VectoRoad, cd_a0_m2, air_density_kg_m3, speed_mps, dv
     """
     cda = drag_area_m2(road, cd_a0_m2, speed_mps)
     return 0.5 * air_density_kg_m3 * cda * (speed_mps * speed_mps + 0.25 * dv_mps * dv_mps)
-
-
-def _cos_sin(grade):
-    r = sqrt(1.0 + grade * grade)
-    return 1.0 / r, grade / r
-
-
-def rolling_force_n(rrc, mass_kg, gravity_mps2, grade):
-    """Rolling resistance ``m g RRC cos θ`` (zero at standstill through the caller's moving flag). [N]"""
-    cos, _ = _cos_sin(grade)
-    return rrc * mass_kg * gravity_mps2 * cos
-
-
-def grade_force_n(mass_kg, gravity_mps2, grade):
-    """Slope force ``m g sin θ``, θ = atan(grade). [N]"""
-    _, sin = _cos_sin(grade)
-    return mass_kg * gravity_mps2 * sin
 
 
 # ============================================================================ driveline
