@@ -111,7 +111,7 @@ class VectoDriverForces:
             self.lac_mass_kg = float(hook(self.p))
         self._gears = range(max(1, int(model.n_gears)))
         self._P = {n: self.p[i] for n, i in model.param_index.items()}
-        self._gear_ratios = [self._ratios(g)[1] for g in self._gears]
+        self._gear_ratios = [self._ratios(g) for g in self._gears]
         hook = getattr(model, "max_vehicle_speed_mps", None)
         self.max_speed_mps = float(hook(self.p)) if callable(hook) else self._top_speed_mps()
         hook = getattr(model, "driver_shifts", None)
@@ -129,12 +129,13 @@ class VectoDriverForces:
                                for axle, ratio in zip(self._axles, ratios)))
         return float(top) * (1.0 - 1e-6)
 
-    def _ratios(self, gear):
-        P = getattr(self, "_P", None) or {n: self.p[i] for n, i in self.model.param_index.items()}
+    def _ratios(self, gear) -> list:
+        """The rear (and front) ratio of each driven axle in ``gear``."""
+        P = self._P
         r = [transmission.ratio_of_gear(gear, self.model.gear_ratios(P))]
         if self.model.dual:
             r.append(P["front_gear_ratio"])
-        return P, r
+        return r
 
     def _available(self, v, gear):
         hook = getattr(self.model, "gear_available", None)
@@ -285,9 +286,7 @@ def controls_for(model: BackwardModel, cycle, shift_map=None, split_map=None, pa
         split_map = default_split_map(model.problem)
     if model.dual and split_map is not None:
         p = model.parameter_vector(params or {})
-        truck, mass = model.truck_with(p), model.effective_mass_kg(p)
-        f_req = data[D.moving] * vehicle.wheel_force_demand_n(truck, data[D.speed_mps], data[D.accel_mps2],
-                                                              data[D.grade], mass)
+        f_req = data[D.moving] * model.wheel_force_demand_n(data[D.speed_mps], data[D.accel_mps2], data[D.grade], p)
         share, on_f, on_r = split_map.lookup(f_req, data[D.speed_mps])
         ctrl[C.front_share] = share
         ctrl[C.front_regen_share] = brakes.front_regen_share(on_f, on_r)
