@@ -70,9 +70,9 @@ from optikit.studies.base import (ReplayRun, Solution, StudyContext, evaluate_de
 from optikit.studies.gear_ratio import optimise_ratio
 from optikit.studies.gearbox_costs import GearCosts, gear_bounds, ordered_grid, ratio_search
 from optikit.studies import gearbox_map as gm
-from optikit.studies.gearbox_common import (cycle_set, dp_controls, gearbox_problem, kept_pct,
-                                            map_exact, n_gears_of, one_speed_problem, ratio_params,
-                                            shift_counts)
+from optikit.studies.gearbox_common import (cycle_set, dp_exact, energy_with_shifts_kwh, gearbox_problem,
+                                            kept_pct, map_exact, n_gears_of, n_shifts, objective_with_shifts,
+                                            one_speed_problem, ratio_params, shift_counts)
 from optikit.studies.gearbox_report import (comparison_rows, held_out_rows, robustness_rows, summarise_validation,
                                             vecto_rows)
 from optikit.studies.ratio import step_label, unmeetable_table
@@ -180,10 +180,9 @@ def baseline_evaluation(ctx: StudyContext, params: dict):
         j, res = evaluate_design(one_speed_problem(pr), ctx.cycles, params)
         return j, res, None
     _, res = evaluate_design(pr, ctx.cycles, params, shift_map=default_shift_map(pr))
-    extra = [ctx.settings.shift_energy_j * n / J_PER_KWH for n in shift_counts(res)]
-    j = sum(wc.weight * (r.summary["energy_kwh"] + e) / r.summary["distance_km"]
-            for wc, r, e in zip(ctx.cycles, res, extra))
-    return float(j), res, extra
+    sh = shift_counts(res)
+    extra = [ctx.settings.shift_energy_j * n / J_PER_KWH for n in sh]
+    return objective_with_shifts(ctx.cycles, res, sh, ctx.settings.shift_energy_j), res, extra
 
 
 def _starts(ctx: StudyContext, mc, par, dp_gears, more=()) -> list:
@@ -219,19 +218,17 @@ def design_map(ctx: StudyContext, costs: GearCosts, box, r_dp, dp_res, t: dict):
         t0 = time.perf_counter()
         pts = ordered_grid(box, s.map_ratio_step)
         costs.prefetch(pts.ravel())
-        vals = []
+        vals, starts = [], []  # the starts at each point are kept: the candidates' searches begin from them
         for p in pts:
             _, dps = costs.solve(p)
             mc.set_costs(*costs.map_rows(p))
-            vals.append(min(mc.value(m) for m in _starts(ctx, mc, par, [d.gears for d in dps],
-                                                          [first.shift_map])))
+            starts.append(_starts(ctx, mc, par, [d.gears for d in dps], [first.shift_map]))
+            vals.append(min(mc.value(m) for m in starts[-1]))
         order = np.argsort(vals)[: s.map_candidates]
         for i in order:
             p = tuple(float(x) for x in pts[i])
-            _, dps = costs.solve(p)
             mc.set_costs(*costs.map_rows(p))
-            r = gm.optimise_map(mc, par, _starts(ctx, mc, par, [d.gears for d in dps], [first.shift_map]),
-                                max_polls=s.map_max_polls)
+            r = gm.optimise_map(mc, par, starts[i], max_polls=s.map_max_polls)
             screening.append({"ratios": list(p), "screen_kwh_per_km": float(vals[i]),
                               "map_kwh_per_km": r.objective_kwh_per_km})
             if r.objective_kwh_per_km < best[2]:
@@ -302,12 +299,9 @@ def solve(ctx: StudyContext, cycles=None, **opts):
     stats["map"] = {k: map_info[k] for k in ("map_evaluations",)}
     v_dp, dps = costs.solve(ratios)
     pr = gearbox_problem(ctx.problem, ratios)
-    dp_exact, dp_res = evaluate_design(pr, wcs, ratio_params(ratios), ctrls=[dp_controls(pr, wc, d.gears, s)
-                                                                             for wc, d in zip(wcs, dps)])
-    dp_exact += sum(wc.weight * s.shift_energy_j * d.n_shifts / J_PER_KWH / r.summary["distance_km"]
-                    for wc, d, r in zip(wcs, dps, dp_res))
+    j_dp, dp_res = dp_exact(ctx.problem, wcs, ratios, dps, s)
     dp_bound = {"ratios": list(rs.ratios), "kwh_per_km": rs.objective_kwh_per_km,
-                "at_design": {"kwh_per_km": v_dp, "exact_kwh_per_km": float(dp_exact),
+                "at_design": {"kwh_per_km": v_dp, "exact_kwh_per_km": j_dp,
                               "shifts": int(sum(d.n_shifts for d in dps))}}
     t1 = time.perf_counter()
     vecto, vr = None, None
@@ -338,11 +332,8 @@ def solve(ctx: StudyContext, cycles=None, **opts):
     t["vecto_missions"] = time.perf_counter() - t1
     params = ratio_params(ratios)
     model = BackwardModel(pr)
-    map_shifts = []
-    for wc in wcs:
-        g = controls_for(model, wc.cycle, smap, params=params)[C.gear]
-        map_shifts.append(int(np.count_nonzero(g != np.concatenate([[0.0], g[:-1]]))))
-    row_extras = [{"dp_kwh_per_km": (r.summary["energy_kwh"] + s.shift_energy_j * d.n_shifts / J_PER_KWH) /
+    map_shifts = [n_shifts(controls_for(model, wc.cycle, smap, params=params)[C.gear]) for wc in wcs]
+    row_extras = [{"dp_kwh_per_km": energy_with_shifts_kwh(r, d.n_shifts, s.shift_energy_j) /
                    r.summary["distance_km"], "dp_shifts": d.n_shifts, "shifts": n,
                    "single_speed_kwh_per_km": (single["per_cycle"][i]["kwh_per_km"] if "per_cycle" in single
                                                else None)}
@@ -377,21 +368,17 @@ def finish(ctx: StudyContext, sol: Solution, res) -> dict:
     box = d.pop("_box")
     s = ctx.settings
     sh = shift_counts(res)
-    j_map = sum(wc.weight * (r.summary["energy_kwh"] + s.shift_energy_j * n / J_PER_KWH) / r.summary["distance_km"]
-                for wc, r, n in zip(ctx.cycles, res, sh))
+    j_map = objective_with_shifts(ctx.cycles, res, sh, s.shift_energy_j)
+    per_cycle = [energy_with_shifts_kwh(r, n, s.shift_energy_j) / r.summary["distance_km"] for r, n in zip(res, sh)]
     ratios = [sol.design[k] for k in GEAR_PARAMETERS[: n_gears_of(ctx)]]
-    for row, r, n in zip(sol.row_extras, res, sh):
+    for row, r, n, j in zip(sol.row_extras, res, sh, per_cycle):
         row["shifts_per_km"] = n / r.summary["distance_km"]
-        row["kept_backward_pct"] = kept_pct(row["single_speed_kwh_per_km"], (r.summary["energy_kwh"] +
-                                            s.shift_energy_j * n / J_PER_KWH) / r.summary["distance_km"],
-                                            row["dp_kwh_per_km"])
+        row["kept_backward_pct"] = kept_pct(row["single_speed_kwh_per_km"], j, row["dp_kwh_per_km"])
     d["comparison"] = comparison_rows(ctx, d, j_map, res, sh)
     return {"constraint_activity": _activity(ctx, ratios, res, box), "comparison": d["comparison"],
             "shift_map_backward": {"kwh_per_km": j_map, "shifts": int(sum(sh)),
-                                   "per_cycle": [{"cycle": r.cycle_name, "shifts": n,
-                                                  "kwh_per_km": (r.summary["energy_kwh"] + s.shift_energy_j * n /
-                                                                 J_PER_KWH) / r.summary["distance_km"]}
-                                                 for r, n in zip(res, sh)]}}
+                                   "per_cycle": [{"cycle": r.cycle_name, "shifts": n, "kwh_per_km": j}
+                                                 for r, n, j in zip(res, sh, per_cycle)]}}
 
 
 def _activity(ctx: StudyContext, ratios, res, box) -> dict:

@@ -19,7 +19,7 @@ from optikit.studies.ratio import RatioEvaluator
 from optikit.units import J_PER_KWH
 
 __all__ = ["n_gears_of", "gearbox_problem", "one_speed_problem", "ratio_params", "kept_pct", "cycle_set",
-           "shift_counts", "map_exact",
+           "n_shifts", "shift_counts", "energy_with_shifts_kwh", "objective_with_shifts", "map_exact", "dp_exact",
            "dp_controls"]
 
 
@@ -91,13 +91,27 @@ def cycle_set(ctx: StudyContext, wcs):
     return ev, iv, costs
 
 
+def n_shifts(gears) -> int:
+    """Gear changes of a gear sequence (from first gear at the start)."""
+    g = np.asarray(gears)
+    return int(np.count_nonzero(g != np.concatenate([[0.0], g[:-1]])))
+
+
 def shift_counts(res) -> list[int]:
     """Gear changes of backward results (from first gear at the start)."""
-    out = []
-    for r in res:
-        g = r.timeseries["ctrl_gear"].to_numpy()
-        out.append(int(np.count_nonzero(g != np.concatenate([[0.0], g[:-1]]))))
-    return out
+    return [n_shifts(r.timeseries["ctrl_gear"].to_numpy()) for r in res]
+
+
+def energy_with_shifts_kwh(r, shifts: int, shift_energy_j: float) -> float:
+    """A backward result's battery energy plus the fixed energy of its ``shifts`` gear changes. [kWh]"""
+    return r.summary["energy_kwh"] + shift_energy_j * shifts / J_PER_KWH
+
+
+def objective_with_shifts(wcs, res, shifts, shift_energy_j: float) -> float:
+    """The weighted energy per km of backward results (one per cycle of ``wcs``) with the fixed energy of
+    their shifts. [kWh/km]"""
+    return float(sum(wc.weight * energy_with_shifts_kwh(r, n, shift_energy_j) / r.summary["distance_km"]
+                     for wc, r, n in zip(wcs, res, shifts)))
 
 
 def map_exact(problem: Problem, wcs, ratios, smap, shift_energy_j: float):
@@ -106,9 +120,18 @@ def map_exact(problem: Problem, wcs, ratios, smap, shift_energy_j: float):
     pr = gearbox_problem(problem, ratios)
     _, res = evaluate_design(pr, wcs, ratio_params(ratios), shift_map=smap)
     sh = shift_counts(res)
-    j = sum(wc.weight * (r.summary["energy_kwh"] + shift_energy_j * n / J_PER_KWH) / r.summary["distance_km"]
-            for wc, r, n in zip(wcs, res, sh))
-    return float(j), res, sh
+    return objective_with_shifts(wcs, res, sh, shift_energy_j), res, sh
+
+
+def dp_exact(problem: Problem, wcs, ratios, dps, s):
+    """The DP's gears (one :class:`~optikit.methods.dp.DPResult` per cycle) in the exact backward model
+    (:func:`dp_controls`, SoC carried) with the fixed shift energy of the settings ``s``: (kWh/km, results)."""
+    pr = gearbox_problem(problem, ratios)
+    j, res = evaluate_design(pr, wcs, ratio_params(ratios), ctrls=[dp_controls(pr, wc, d.gears, s)
+                                                                   for wc, d in zip(wcs, dps)])
+    j += sum(wc.weight * s.shift_energy_j * d.n_shifts / J_PER_KWH / r.summary["distance_km"]
+             for wc, d, r in zip(wcs, dps, res))
+    return float(j), res
 
 
 def dp_controls(pr: Problem, wc, gears, s) -> np.ndarray:

@@ -52,13 +52,7 @@ def cycle_row(ctx, wcs, ratios, smap, r_single, prepared=None) -> dict:
     bad = int(np.count_nonzero(iv["reason"] > 0))
     row = {"cycle": wcs[0].name, "unmeetable_steps": bad, "distance_km": wcs[0].distance_km}
     v_dp, dps = costs.solve(ratios)
-    pr = gb.gearbox_problem(ctx.problem, ratios)
-    if np.isfinite(v_dp):
-        j_dp, res_dp = evaluate_design(pr, wcs, gb.ratio_params(ratios),
-                                       ctrls=[gb.dp_controls(pr, wc, d.gears, s) for wc, d in zip(wcs, dps)])
-        j_dp += s.shift_energy_j * dps[0].n_shifts / J_PER_KWH / res_dp[0].summary["distance_km"]
-    else:
-        j_dp = None
+    j_dp = gb.dp_exact(ctx.problem, wcs, ratios, dps, s)[0] if np.isfinite(v_dp) else None
     j_map, res, sh = gb.map_exact(ctx.problem, wcs, ratios, smap, s.shift_energy_j)
     j1 = evaluate_design(ctx.cache["single_speed_problem"], wcs, {"gear_ratio": r_single})[0] if r_single else None
     row.update({"dp_kwh_per_km": j_dp, "map_kwh_per_km": j_map, "single_speed_kwh_per_km": j1,
@@ -127,14 +121,10 @@ def comparison_rows(ctx, d: dict, j_map: float, res, shifts) -> dict:
     v = d.get("vecto") or {}
     return {"map_kwh_per_km": j_map, "dp_at_design_kwh_per_km": j_dp,
             "dp_bound_kwh_per_km": d["dp_bound"]["kwh_per_km"], "single_speed_kwh_per_km": j1,
-            "kept_backward_pct": _kept(j1, j_map, j_dp), "map_saving_vs_single_speed_pct": saving_pct(j_map, j1),
+            "kept_backward_pct": gb.kept_pct(j1, j_map, j_dp), "map_saving_vs_single_speed_pct": saving_pct(j_map, j1),
             "dp_saving_vs_single_speed_pct": saving_pct(j_dp, j1), "map_shifts_per_km": sum(shifts) / km,
             "vecto_kwh_per_km": v.get("kwh_per_km"), "vecto_shifts_per_km": v.get("shifts_per_km"),
             "map_saving_vs_vecto_pct": saving_pct(j_map, v.get("kwh_per_km"))}
-
-
-def _kept(j1, j_map, j_dp):
-    return gb.kept_pct(j1, j_map, j_dp)
 
 
 def summarise_validation(result, outcomes: list[dict]) -> dict:
