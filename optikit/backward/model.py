@@ -154,7 +154,8 @@ class BackwardModel:
         return np.array(self.initial_state_expr([values[n] for n in self.param_names]), dtype=float)
 
     def initial_state_expr(self, p) -> list:
-        """:meth:`initial_state` as a list of expressions of the parameter vector ``p`` (symbols allowed)."""
+        """:meth:`initial_state` as a list of expressions of the parameter vector ``p`` (symbols allowed; an
+        array of parameter rows × designs gives each row for every design)."""
         x = [self.problem.battery.soc_initial + 0.0 * p[0]]
         for role, kind in self.thermal_models.items():
             pre = "" if role == "rear" else "front_"
@@ -876,7 +877,7 @@ class BackwardModel:
         """
         prepared = self.prepare(cycle, ctrl)
         P = np.atleast_2d(np.asarray(P, dtype=float))
-        x0 = np.array([self.initial_state(dict(zip(self.param_names, P[i]))) for i in range(P.shape[0])])
+        x0 = np.asarray(self.initial_state_expr(P.T), dtype=float).T  # every design's start state at once
         b = self.kernel.run_batch(x0, prepared.data, prepared.ctrl, P, threads=threads)
         return [BackwardResult.from_totals(self, cycle, b.totals[i], b.x_end[i], int(b.counts[i, 0]), P[i])
                 for i in range(P.shape[0])]
