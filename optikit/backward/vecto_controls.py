@@ -35,7 +35,7 @@ from optikit.controllers import vecto_amt
 from optikit.controllers.vecto_amt import VectoAMTShift
 from optikit.data.vecto.driver import driver_actions
 
-__all__ = ["vecto_controls", "vecto_gear_sequence", "rule_controls", "vecto_rule"]
+__all__ = ["vecto_controls", "rule_controls", "vecto_rule"]
 
 
 def vecto_rule(vecto) -> VectoAMTShift:
@@ -57,12 +57,6 @@ def vecto_controls(model, cycle, params: dict | None = None) -> np.ndarray:
     return ctrl
 
 
-def vecto_gear_sequence(model, data: np.ndarray, ctrl: np.ndarray, params: dict | None = None):
-    """Gear (0 = first) and ``regen_enable`` per step by VECTO's rule with the truck's own timers, on the data
-    matrix ``data`` with the other controls ``ctrl`` (their ``gear`` and ``regen_enable`` rows are ignored)."""
-    return _run(model, data, vecto_rule(model.vecto), params, ctrl)
-
-
 def rule_controls(model, cycle, rule: VectoAMTShift, params: dict | None = None, ctrl: np.ndarray | None = None):
     """(gear, regen_enable) per step of ``cycle`` when ``rule`` drives the gearbox of ``model``'s truck.
 
@@ -77,13 +71,12 @@ def rule_controls(model, cycle, rule: VectoAMTShift, params: dict | None = None,
     params
         Model parameters.
     ctrl
-        The other controls (``motor_off`` marks coasting); default the model's.
+        The other controls (``motor_off`` marks coasting; ``gear`` and ``regen_enable`` are ignored);
+        default the model's.
     """
     data = model.cycle_data(cycle)
-    return _run(model, data, rule, params, model.default_controls(data.shape[1]) if ctrl is None else ctrl)
-
-
-def _run(model, data: np.ndarray, rule: VectoAMTShift, params, ctrl):
+    if ctrl is None:
+        ctrl = model.default_controls(data.shape[1])
     ng = model.n_gears
     p = model.parameter_vector(params or {})
     x0 = model.initial_state(params)
