@@ -77,7 +77,7 @@ from optikit.studies.gearbox_report import (comparison_rows, held_out_rows, robu
                                             vecto_rows)
 from optikit.studies.ratio import step_label, unmeetable_table
 from optikit.studies.requirements import gearbox_ratio_box, requirement_margins
-from optikit.units import J_PER_KWH
+from optikit.units import J_PER_KWH, KMH_PER_MPS
 
 __all__ = ["KIND", "Settings", "GearboxSettings", "gearbox_problem", "design_problem", "baseline_design",
            "baseline_evaluation", "unmeetable", "solve", "finish", "summarise_validation", "map_exact", "kept_pct"]
@@ -204,7 +204,7 @@ def design_map(ctx: StudyContext, costs: GearCosts, box, r_dp, dp_res, t: dict):
     G = n_gears_of(ctx)
     bp = tuple(s.map_accel_breakpoints_mps2)
     mc = gm.map_costs_for(costs, bp, s.map_speed_views)
-    v_top = float(np.max(costs.ev.data[ROW.speed_mps, : costs.ev.n])) * 3.6 + 10.0
+    v_top = float(np.max(costs.ev.data[ROW.speed_mps, : costs.ev.n])) * KMH_PER_MPS + 10.0
     par = gm.MapParameters(G - 1, bp, grade=s.map_grade, t_min_lo_s=s.min_time_in_gear_s,
                            shift_time_s=s.shift_time_s, v_max_kmh=v_top, preview=s.map_preview,
                            preview_up=s.map_preview, brake_hold=s.map_brake_hold)

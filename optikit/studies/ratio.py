@@ -106,13 +106,18 @@ class RatioEvaluator:
         self.exempt = np.zeros(self.n_pad)
         self._rows_idx = [Y[n] for n in ("battery_power_w", "infeasible", "traction_torque_margin_nm",
                                          "overspeed_margin_rad_s", "regen_battery_power_w")]
-        self._blocks = []
-        for b in range(self.nb):
-            sl = slice(b * self.B, (b + 1) * self.B)
-            self._blocks.append((np.ascontiguousarray(self.soc[sl]), self.data[:, sl].ravel(order="F"),
-                                 self.ctrl[:, sl].ravel(order="F")))
+        self._blocks = self._make_blocks()
         self._pvec = np.ascontiguousarray(self.p)
         self._row_bufs = None
+
+    def _make_blocks(self) -> list:
+        """The compiled row function's inputs per block of steps: (SoC, data, controls), contiguous."""
+        out = []
+        for b in range(self.nb):
+            sl = slice(b * self.B, (b + 1) * self.B)
+            out.append((np.ascontiguousarray(self.soc[sl]), self.data[:, sl].ravel(order="F"),
+                        self.ctrl[:, sl].ravel(order="F")))
+        return out
 
     def with_controls(self, **rows) -> "RatioEvaluator":
         """A copy whose control rows ``rows`` (name → one value per step of the set, length n) replace the
@@ -121,11 +126,7 @@ class RatioEvaluator:
         out.ctrl = self.ctrl.copy()
         for name, values in rows.items():
             out.ctrl[C[name], : self.n] = np.asarray(values, dtype=float)
-        out._blocks = []
-        for b in range(self.nb):
-            sl = slice(b * self.B, (b + 1) * self.B)
-            out._blocks.append((np.ascontiguousarray(self.soc[sl]), self.data[:, sl].ravel(order="F"),
-                                out.ctrl[:, sl].ravel(order="F")))
+        out._blocks = out._make_blocks()
         out._row_bufs = None
         for attr in ("_nlp_key", "_nlp_slots"):
             out.__dict__.pop(attr, None)
