@@ -44,11 +44,11 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from optikit.backward.model import CTRL_ROWS, DATA_ROWS, BackwardModel
+from optikit.backward.model import BackwardModel
+from optikit.backward.schema import C, D
 from optikit.backward.api import controls_for
 from optikit.components import transmission
 from optikit.config import Problem
@@ -208,11 +208,8 @@ def cycle_steps(problem: Problem, cycles, params: dict | None = None) -> list[Cy
     for wc in resolve_cycles(problem, cycles):
         data = model.cycle_data(wc.cycle)
         ctrl = controls_for(model, wc.cycle, params=params)
-        row = {n: data[i] for i, n in enumerate(DATA_ROWS)}
-        regen = ctrl[CTRL_ROWS.index("regen_enable")] if "regen_enable" in CTRL_ROWS else np.ones(data.shape[1])
-        off = ctrl[CTRL_ROWS.index("motor_off")] if "motor_off" in CTRL_ROWS else None
-        out.append(CycleSteps(wc.name, wc.weight, row["speed_mps"], row["accel_mps2"], row["grade"], row["dt_s"],
-                              row["moving"], ctrl[CTRL_ROWS.index("gear")].astype(int), regen, off))
+        out.append(CycleSteps(wc.name, wc.weight, data[D.speed_mps], data[D.accel_mps2], data[D.grade], data[D.dt_s],
+                              data[D.moving], ctrl[C.gear].astype(int), ctrl[C.regen_enable], ctrl[C.motor_off]))
     return out
 
 
@@ -220,12 +217,10 @@ def design_space(problem: Problem, st: CoDesignSettings) -> DesignSpace:
     """Bounds, mass law and costs in the convex model's form."""
     law = exact.mass_law(problem, st)
     bat = problem.battery
-    rated = problem.rear_motor.peak_power_w + (problem.front_motor.peak_power_w
-                                               if problem.powertrain.layout == "dual" else 0.0)
     r0 = bat.r_int_ohm * law.reference_kwh if bat.model == "rint" else 0.0
     return DesignSpace(st.scale_min, st.scale_max, st.battery_min_kwh, st.battery_max_kwh, st.c_rate_discharge_per_h,
                        st.c_rate_charge_per_h, law.window, st.range_km, st.reserve_fraction,
-                       law.mass_at_zero_kg, law.mass_per_scale_kg, law.mass_per_kwh_kg, rated / 1000.0,
+                       law.mass_at_zero_kg, law.mass_per_scale_kg, law.mass_per_kwh_kg, exact.rated_kw(problem),
                        st.motor_inverter_cost_per_kw, st.battery_cost_per_kwh, r0, bat.ocv_v)
 
 
@@ -518,7 +513,9 @@ def _explain_failure(res: CoDesignResult, model: ConvexModel, search: _Search, s
                    f"{d.slacks.get(d.binding, 0.0):.3g}; s = {d.scale:.3f}, E = {d.battery_kwh:.0f} kWh)")
 
 
-def pareto_front(problem: Problem, cycles=None, settings: CoDesignSettings | None = None) -> ParetoResult:
+def pareto_front(problem: Problem, cycles=None, settings: CoDesignSettings | None = None, *,
+                 model: ConvexModel | None = None, fits=None,
+                 energy_optimum: CoDesignResult | None = None) -> ParetoResult:
     """Energy per km against component cost, ``pareto_points`` designs by sweeping the weight λ.
 
     The two ends first: the energy optimum (λ = 0) and the cost optimum (components only, the energy as a
@@ -527,12 +524,16 @@ def pareto_front(problem: Problem, cycles=None, settings: CoDesignSettings | Non
     points spread along it); each point's ratio is a golden section within a quarter scan step around
     the ratio interpolated between the ends (one golden-section step: the exact polish refines it).
     Each design is re-evaluated exactly (and polished when ``exact_polish``).
+
+    ``model, fits`` (:func:`build_model` for these cycles and settings) and ``energy_optimum`` (the result of
+    :func:`solve_co_design` with objective 'energy' on that model) are re-used when given.
     """
     t0 = time.perf_counter()
     st = settings or settings_from_problem(problem)
-    model, fits = build_model(problem, cycles, st)
+    if model is None:
+        model, fits = build_model(problem, cycles, st)
     cycles = model.weighted_cycles
-    first = solve_co_design(problem, cycles, st, objective="energy", model=model, fits=fits)
+    first = energy_optimum or solve_co_design(problem, cycles, st, objective="energy", model=model, fits=fits)
     if not first.success:
         return ParetoResult([ParetoPoint(0.0, first)], time.perf_counter() - t0, math.nan, math.nan, st)
     j0, c0 = first.convex_kwh_per_km, first.design.component_cost_eur
@@ -570,7 +571,7 @@ def baseline_design(ctx) -> dict:
     """The problem's own design: its motor scale, battery and ratios."""
     pr = ctx.problem
     return {"torque_scale": pr.powertrain.torque_scale, **problem_ratios(pr),
-            "battery_kwh": pr.battery.usable_energy_kwh / (pr.battery.soc_max - pr.battery.soc_min)}
+            "battery_kwh": exact.mass_law(pr, ctx.settings).reference_kwh}
 
 
 def solve(ctx):
@@ -580,7 +581,8 @@ def solve(ctx):
 
     st = ctx.settings
     st.validate(ctx.source)
-    res = solve_co_design(ctx.problem, ctx.cycles, st)
+    model, fits = build_model(ctx.problem, ctx.cycles, st)  # one model for the optimum and the front
+    res = solve_co_design(ctx.problem, ctx.cycles, st, model=model, fits=fits)
     info = res.to_dict()
     stats = {"solver": res.solver, "solver_status": res.solver_status, "duality_gap": res.duality_gap,
              "solve_time_s": res.solve_time_s, "solves": res.solves, "polish_evaluations": res.polish_evaluations}
@@ -598,7 +600,8 @@ def solve(ctx):
                "co_design_exact_kwh_per_km": res.kwh_per_km}
     replay = [ReplayRun("optimum", pr_d, wc.cycle, params) for wc in ctx.cycles]
     if st.pareto:
-        front = pareto_front(ctx.problem, ctx.cycles, st)
+        front = pareto_front(ctx.problem, ctx.cycles, st, model=model, fits=fits,
+                             energy_optimum=res if res.objective_kind == "energy" else None)
         details["pareto"] = front.rows()
         details["_pareto"] = front
         for label, p in front.replay_designs(ctx.problem):

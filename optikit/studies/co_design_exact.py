@@ -33,7 +33,8 @@ import numpy as np
 
 from optikit.backward.api import controls_for
 from optikit.controllers import problem_controllers
-from optikit.backward.model import CTRL_ROWS, DATA_ROWS, OUTPUTS, BackwardModel
+from optikit.backward.model import BackwardModel
+from optikit.backward.schema import C, D, Y
 from optikit.config import Problem
 from optikit.errors import ConfigError
 from optikit.studies.cycles import resolve_cycles
@@ -41,11 +42,8 @@ from optikit.studies.requirements import Requirements, requirement_margins
 from optikit.units import J_PER_KWH
 
 __all__ = ["rule_reads_design", "ExactBatch", "polish", "Design", "rear_ratios", "ratio_keys", "problem_ratios", "requirement_function", "objective_weights",
-           "requirement_ok", "MassLaw", "mass_law", "design_problem", "design_params", "make_design", "ExactEvaluation",
+           "requirement_ok", "MassLaw", "mass_law", "rated_kw", "design_problem", "design_params", "make_design", "ExactEvaluation",
            "exact_evaluate", "resize_battery", "GridResult", "exact_grid"]
-
-_I_P = OUTPUTS.index("battery_power_w")
-_I_INF = OUTPUTS.index("infeasible")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -193,11 +191,15 @@ def design_params(problem: Problem, scale: float, battery_kwh: float, ratios: di
     return p
 
 
+def rated_kw(problem: Problem) -> float:
+    """Peak power of the unscaled motor(s), both for the dual layout (the cost law's power at s = 1). [kW]"""
+    return (problem.rear_motor.peak_power_w + (problem.front_motor.peak_power_w
+                                               if problem.powertrain.layout == "dual" else 0.0)) / 1000.0
+
+
 def make_design(problem: Problem, scale: float, battery_kwh: float, ratios: dict, settings, law: MassLaw):
     """A :class:`~optikit.studies.co_design.Design` with its mass, usable energy and cost."""
-    rated_kw = (problem.rear_motor.peak_power_w + (problem.front_motor.peak_power_w
-                                                   if problem.powertrain.layout == "dual" else 0.0)) / 1000.0
-    cost = settings.motor_inverter_cost_per_kw * rated_kw * scale + settings.battery_cost_per_kwh * battery_kwh
+    cost = settings.motor_inverter_cost_per_kw * rated_kw(problem) * scale + settings.battery_cost_per_kwh * battery_kwh
     return Design(float(scale), float(battery_kwh), {k: float(v) for k, v in ratios.items()},
                   float(law.mass_kg(scale, battery_kwh)), float(law.window * battery_kwh), float(cost))
 
@@ -256,11 +258,11 @@ def _split_controls(ctrl: np.ndarray, torques: dict, a: int, b: int) -> np.ndarr
     pos = np.maximum(tf, 0) + np.maximum(tr, 0)
     neg = np.maximum(-tf, 0) + np.maximum(-tr, 0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        share = np.where(pos > 1e-9, np.maximum(tf, 0) / pos, ctrl[CTRL_ROWS.index("front_share")])
-        rshare = np.where(neg > 1e-9, np.maximum(-tf, 0) / neg, ctrl[CTRL_ROWS.index("front_regen_share")])
+        share = np.where(pos > 1e-9, np.maximum(tf, 0) / pos, ctrl[C.front_share])
+        rshare = np.where(neg > 1e-9, np.maximum(-tf, 0) / neg, ctrl[C.front_regen_share])
     ctrl = ctrl.copy()
-    ctrl[CTRL_ROWS.index("front_share")] = share
-    ctrl[CTRL_ROWS.index("front_regen_share")] = rshare
+    ctrl[C.front_share] = share
+    ctrl[C.front_regen_share] = rshare
     return ctrl
 
 
@@ -383,25 +385,25 @@ class ExactBatch:
     Each design is one run of the backward model's compiled kernel (:mod:`optikit.backward.kernel`) with its
     step outputs (the charge clipping and the largest power need them); the gear sequence is the problem's
     shift rule at the problem's own design, or at each design (:func:`rule_reads_design`).
+
+    One model serves every design: the battery size is its parameter ``usable_energy_j``; the model is built
+    at the first design's battery (what is not a parameter, a 'rint' battery's resistance, is that one's).
     """
 
     def __init__(self, problem: Problem, cycles, settings):
         self.problem, self.settings = problem, settings
         self.law = mass_law(problem, settings)
         self.wcs = resolve_cycles(problem, cycles)
-        base = BackwardModel(problem)
-        self.one_model = "usable_energy_j" in base.param_index  # the battery size is a model parameter
         self.per_design = rule_reads_design(problem, settings)  # the shift rule run at every design
         self.n_evaluations = 0
-        self._models: dict = {}
+        self._built = None
 
     def _model(self, battery_kwh: float):
-        key = None if self.one_model else round(float(battery_kwh), 9)
-        if key not in self._models:
+        """The model and its prepared cycles, built on the first call at ``battery_kwh``."""
+        if self._built is None:
             m = BackwardModel(design_problem(self.problem, float(battery_kwh), self.law))
-            preps = [m.prepare(wc.cycle, controls_for(m, wc.cycle)) for wc in self.wcs]
-            self._models[key] = (m, preps)
-        return self._models[key]
+            self._built = (m, [m.prepare(wc.cycle, controls_for(m, wc.cycle)) for wc in self.wcs])
+        return self._built
 
     def __call__(self, designs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(kWh/km, component cost [€], feasible) of ``[(s, E, ratios), ...]``."""
@@ -409,27 +411,24 @@ class ExactBatch:
         k = len(designs)
         self.n_evaluations += k
         energy, pmax, n_inf = np.zeros(k), np.full(k, -np.inf), np.zeros(k)
-        groups: dict = {}
-        for q, (_, e, _) in enumerate(designs):
-            groups.setdefault(None if self.one_model else round(e, 9), []).append(q)
         st = self.settings
-        for idx in groups.values():
-            model, preps = self._model(designs[idx[0]][1])
-            P = np.array([model.parameter_vector(design_params(model.problem, *designs[q][:2], designs[q][2],
-                                                               self.law, model)) for q in idx])
-            caps = [-st.c_rate_charge_per_h * designs[q][1] * 1000.0 for q in idx]
+        if designs:
+            model, preps = self._model(designs[0][1])
+            P = np.array([model.parameter_vector(design_params(model.problem, a, b, r, self.law, model))
+                          for a, b, r in designs])
+            caps = [-st.c_rate_charge_per_h * b * 1000.0 for _, b, _ in designs]
             x0 = model.initial_state()
             for wc, prep in zip(self.wcs, preps):
-                dt = prep.data[DATA_ROWS.index("dt_s")]
-                for col, q in enumerate(idx):  # the compiled kernel, one run per design (its step outputs kept)
+                dt = prep.data[D.dt_s]
+                for q in range(k):  # the compiled kernel, one run per design (its step outputs kept)
                     ctrl = prep.ctrl
                     if self.per_design:
-                        ctrl = controls_for(model, wc.cycle, params=dict(zip(model.param_names, P[col])))
-                    y = model.kernel.run(x0, prep.data, ctrl, P[col], timeseries=True).Y
-                    p = y[:, _I_P]
-                    energy[q] += wc.weight * float(np.maximum(p, caps[col]) @ dt) / J_PER_KWH / wc.distance_km
+                        ctrl = controls_for(model, wc.cycle, params=dict(zip(model.param_names, P[q])))
+                    y = model.kernel.run(x0, prep.data, ctrl, P[q], timeseries=True).Y
+                    p = y[:, Y.battery_power_w]
+                    energy[q] += wc.weight * float(np.maximum(p, caps[q]) @ dt) / J_PER_KWH / wc.distance_km
                     pmax[q] = max(pmax[q], float(p.max()))
-                    n_inf[q] += float(np.count_nonzero(y[:, _I_INF] > 0.5))
+                    n_inf[q] += float(np.count_nonzero(y[:, Y.infeasible] > 0.5))
         cost = np.array([make_design(self.problem, a, b, r, st, self.law).component_cost_eur for a, b, r in designs])
         ok = np.array([all(v >= -1e-6 for v in requirement_ok(self.problem, a, r).values()) for a, _, r in designs])
         caps = np.array([b for _, b, _ in designs])
