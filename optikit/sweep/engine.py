@@ -744,7 +744,7 @@ def _simulate_rows(task: dict, points: list) -> list[dict]:
             first = members[0][1]
             model = BackwardModel(first)
             ctrl = controls_for(model, members[0][2])
-            P = np.array([model.parameter_vector(model_of(m[1]).default_parameters()) for m in members])
+            P = np.array([model.parameter_vector(schema.parameter_values(m[1])) for m in members])
             results = model.evaluate_batch(members[0][2], P, ctrl)
             outs = [outputs_of(r) for r in results]
             err = None
@@ -760,13 +760,6 @@ def _simulate_rows(task: dict, points: list) -> list[dict]:
                 row.update(status="error", error=err)
             row.update(model_s=dt, model_cpu_s=dc, point_s=t_build + dt)
     return [rows[pt[0]] for pt in points]
-
-
-def model_of(problem: Problem):
-    """The backward model of a problem (its parameter vector is the point's design)."""
-    from optikit.backward.model import BackwardModel
-
-    return BackwardModel(problem)
 
 
 def _run_batch(task: dict, points: list) -> dict:
