@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from optikit.results import figures_co_design, figures_gearbox, figures_sizing, figures_torque_split, plots
 
 __all__ = ["FIGURES", "study_figures", "operating_points_figure"]
@@ -38,16 +36,6 @@ def scan_figure(result, folder: Path) -> list[Path]:
                                  optimum=(result.design["gear_ratio"], result.objective_kwh_per_km),
                                  baseline=(result.baseline["design"]["gear_ratio"], result.baseline.get("kwh_per_km")),
                                  xlabel="gear ratio [-]")]
-
-
-def shift_map_figure(result, folder: Path) -> list[Path]:
-    ts, smap = result.extra.get("timeseries"), result.extra.get("shift_map")
-    if smap is None or ts is None:
-        return []
-    g = np.asarray(ts["ctrl_gear"].to_numpy(), dtype=int)
-    ratios = " / ".join(f"{v:.3f}" for k, v in result.design.items() if k.startswith("gear_ratio"))
-    return [plots.shift_map_figure(smap, ts["speed_mps"].to_numpy(), ts["accel_mps2"].to_numpy(), g,
-                                   folder / "shift_map.png", title=f"shift map over the optimal gears ({ratios})")]
 
 
 #: Study kind → figure functions (a kind not listed gets the operating points).

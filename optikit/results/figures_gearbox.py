@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from optikit.results.plots import _plt, save_figure
+from optikit.units import KMH_PER_MPS
 
 __all__ = ["shift_map_figure", "robustness_figure", "robustness_table", "GEAR_COLOURS", "TABLE_COLUMNS"]
 
@@ -26,7 +27,7 @@ def shift_map_figure(result, folder: Path) -> list[Path]:
     if smap is None or ts is None or not hasattr(smap, "boundary_thresholds"):
         return []
     plt = _plt()
-    v = ts["speed_mps"].to_numpy() * 3.6
+    v = ts["speed_mps"].to_numpy() * KMH_PER_MPS
     a = ts["accel_mps2"].to_numpy()
     g = np.asarray(ts["ctrl_gear"].to_numpy(), dtype=int)
     mv = v > 0.1
@@ -40,8 +41,8 @@ def shift_map_figure(result, folder: Path) -> list[Path]:
     aa = np.linspace(lo, hi, 200)
     up, dn = smap.boundary_thresholds(aa)
     for b in range(smap.n_boundaries):
-        ax.plot(up[b] * 3.6, aa, "-", c="k", lw=1.5, label="upshift above" if b == 0 else None)
-        ax.plot(dn[b] * 3.6, aa, "--", c="k", lw=1.5, label="downshift below" if b == 0 else None)
+        ax.plot(up[b] * KMH_PER_MPS, aa, "-", c="k", lw=1.5, label="upshift above" if b == 0 else None)
+        ax.plot(dn[b] * KMH_PER_MPS, aa, "--", c="k", lw=1.5, label="downshift below" if b == 0 else None)
     ratios = " / ".join(f"{v:.3f}" for k, v in result.design.items() if k.startswith("gear_ratio"))
     ax.set_xlabel("speed [km/h]")
     ax.set_ylabel("demanded acceleration [m/s²]")

@@ -3,9 +3,9 @@
 * :func:`efficiency_map_with_points`: the drive (motor + inverter) efficiency
   map as a contour, with a cycle's operating points scattered on it (thesis
   figs 6.1, 6.4), coloured by gear when the points carry one;
-* :func:`objective_scan`: energy per km against one design variable;
-* :func:`shift_map_figure`: up/downshift thresholds against demanded
-  acceleration over the optimal gear decisions of the cycle.
+* :func:`objective_scan`: energy per km against one design variable
+  (the shift-map figure of the gearbox studies is in
+  :mod:`optikit.results.figures_gearbox`).
 """
 
 from __future__ import annotations
@@ -16,9 +16,8 @@ import math
 from pathlib import Path
 
 import numpy as np
-from optikit.units import KMH_PER_MPS
 
-__all__ = ["efficiency_map_with_points", "operating_points", "objective_scan", "shift_map_figure", "headline_figure"]
+__all__ = ["efficiency_map_with_points", "operating_points", "objective_scan", "headline_figure"]
 
 #: Contour levels of the efficiency maps. [-]
 LEVELS = [0.5, 0.7, 0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.95, 0.96, 0.97, 0.98]
@@ -123,32 +122,6 @@ def objective_scan(x, kwh_per_km, path, optimum=None, baseline=None, xlabel: str
     ax.set_ylabel("battery energy [kWh/km]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return save_figure(fig, path)
-
-
-def shift_map_figure(shift_map, speed_mps, accel_mps2, gears, path, title: str = ""):
-    """The shift map's thresholds over the optimal gear of every moving step (PNG)."""
-    plt = _plt()
-    v = np.asarray(speed_mps, dtype=float) * KMH_PER_MPS
-    a = np.asarray(accel_mps2, dtype=float)
-    g = np.asarray(gears)
-    fig, ax = plt.subplots(figsize=(6.8, 4.6))
-    mv = v > 0.1
-    for gear, colour in ((0, "tab:red"), (1, "tab:orange")):
-        sel = mv & (g == gear)
-        ax.scatter(v[sel], a[sel], s=4, c=colour, alpha=0.5, lw=0, label=f"optimal gear {gear + 1}")
-    bp = np.asarray(shift_map.accel_breakpoints_mps2)
-    lo = min(a[mv].min() if mv.any() else -1.0, bp.min()) - 0.1
-    hi = max(a[mv].max() if mv.any() else 1.0, bp.max()) + 0.1
-    aa = np.linspace(lo, hi, 200)
-    up, dn = shift_map.thresholds(aa)
-    ax.plot(np.asarray(up) * KMH_PER_MPS, aa, "k-", lw=1.5, label="upshift above")
-    ax.plot(np.asarray(dn) * KMH_PER_MPS, aa, "k--", lw=1.5, label="downshift below")
-    ax.set_xlabel("speed [km/h]")
-    ax.set_ylabel("demanded acceleration [m/s²]")
-    ax.set_title(title or shift_map.name)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, markerscale=3)
     return save_figure(fig, path)
 
 
