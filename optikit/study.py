@@ -40,14 +40,12 @@ from pathlib import Path
 from optikit.config import Problem
 from optikit.errors import ConfigError
 from optikit.studies import study_kind, study_module
-from optikit.studies.base import ReplayRun, StudyResult, run_study
-from optikit.results.store import RunWriter
-from optikit.results.figures import study_figures
-from optikit.results.design_file import design_toml
-from optikit.results.design_file import toml_value
-from optikit.studies.base import CommonSettings, read_settings
-from optikit.forward.validate import validate as forward_validate
+from optikit.studies.base import CommonSettings, ReplayRun, StudyResult, read_settings, run_study
 from optikit.studies.cycles import resolve_cycles
+from optikit.forward.validate import validate as forward_validate
+from optikit.results.design_file import design_toml, toml_value
+from optikit.results.figures import study_figures
+from optikit.results.store import RunWriter
 
 __all__ = ["optimise", "replay_forward", "write_run"]
 

@@ -48,7 +48,6 @@ from optikit.io import read_numeric_csv
 
 from optikit.errors import MapError, did_you_mean
 from optikit.components import inverter as inverter_c, motor as motor_c
-from optikit.components import motor as motor_c
 from optikit.components.efficiency import conversion_efficiency
 
 __all__ = [

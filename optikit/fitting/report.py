@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from optikit.errors import MapError
-from optikit.fitting.maps import CONSTANT_NAMES, LossData
-from optikit.errors import ConfigError
-from optikit.config import Motor, from_mapping
 from optikit.components import motor as motor_c
+from optikit.config import Motor, from_mapping
+from optikit.errors import ConfigError, MapError
+from optikit.fitting.maps import CONSTANT_NAMES, LossData
 
 __all__ = [
     "MATCH_TOLERANCE_PTS",
