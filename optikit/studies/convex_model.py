@@ -75,6 +75,7 @@ import scipy.sparse as sps
 
 from optikit.components import auxiliaries, vehicle
 from optikit.studies.co_design_losses import axle_coefficients
+from optikit.units import J_PER_KWH
 
 __all__ = ["CycleSteps", "DesignSpace", "ConvexSolution", "ConvexModel", "FAMILIES", "RELAXABLE", "solver_gap"]
 
@@ -558,7 +559,7 @@ class ConvexModel:
         pw[a] = KW * pa[r]
         out.battery_power_w = pw
         out.per_cycle_kwh_per_km = [float(self.wj[lo:hi] @ pw[lo:hi]) / KW / c.weight if c.weight > 0 else
-                                    float(np.sum(c.dt_s * pw[lo:hi])) / 3.6e6 / c.distance_km
+                                    float(np.sum(c.dt_s * pw[lo:hi])) / J_PER_KWH / c.distance_km
                                     for c, lo, hi in zip(self.cycles, self.bounds[:-1], self.bounds[1:])]
         dv = self._range_con.dual_value
         out.range_dual = None if dv is None else float(np.asarray(dv).ravel()[0])
