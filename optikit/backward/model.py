@@ -64,6 +64,7 @@ from optikit.components import auxiliaries, battery as battery_c, battery_map, b
 from optikit.components import motor as motor_c, motor_map, thermal as thermal_c, transmission, vecto_truck as vt
 from optikit.components import vehicle
 from optikit.config import Problem
+from optikit.data.vecto.profile import vecto_step_grade
 from optikit.errors import ConfigError
 from optikit.nonsmooth import fmax, fmin, is_symbolic, smoothing, where_positive
 from optikit.units import J_PER_KWH
@@ -815,7 +816,7 @@ class BackwardModel:
         Converted once per cycle object and kept (read-only) for every later
         design evaluated on it.  A VECTO truck takes VECTO's gradient of a step,
         ``Δh/Δs`` of the profile's altitude between the step's ends
-        (:func:`vecto_step_grade`), where the cycle comes from a distance-based
+        (:func:`optikit.data.vecto.profile.vecto_step_grade`), where the cycle comes from a distance-based
         profile; other trucks the mean of the samples' grades.
         """
         vecto = self.vecto is not None
@@ -915,32 +916,6 @@ _KERNELS: dict = {}
 #: Data matrices by cycle object (kept while the cycle lives); VECTO trucks' (their step grade) apart.
 _CYCLE_DATA: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 _CYCLE_DATA_VECTO: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-
-
-def vecto_step_grade(cycle) -> np.ndarray | None:
-    """VECTO's gradient of each step of a cycle driven from a distance-based profile, else None. [-]
-
-    ``Δh/Δs`` between the step's ends on the profile's altitude (integrated from
-    its grade column, linear between rows; VECTO's ``ComputeGradient``): the
-    VECTO driver's own ``meta['step_grade']`` when it drove the cycle, else from
-    the samples' distances (``meta['distance_at_sample_m']``) of the profile
-    converter.  A step that covers no distance keeps the mean of its samples.
-    """
-    meta = cycle.meta
-    n = cycle.n_steps
-    if "step_grade" in meta and len(meta["step_grade"]) >= n:
-        return np.asarray(meta["step_grade"][:n], dtype=float)
-    if not all(k in meta for k in ("distance_at_sample_m", "profile_distance_m", "profile_grade")):
-        return None
-    s = np.asarray(meta["distance_at_sample_m"], dtype=float)[: n + 1]
-    if s.size != n + 1:
-        return None
-    ps = np.asarray(meta["profile_distance_m"], dtype=float)
-    h = np.concatenate([[0.0], np.cumsum(np.asarray(meta["profile_grade"], dtype=float)[:-1] * np.diff(ps))])
-    alt = np.interp(s, ps, h)
-    ds = np.diff(s)
-    mean = 0.5 * (cycle.grade[1:] + cycle.grade[:-1])
-    return np.where(ds > 1e-9, np.diff(alt) / np.where(ds > 1e-9, ds, 1.0), mean)
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,12 +17,14 @@
 from optikit.data.vecto.profile import (
     A_BRAKE_DEFAULT_MPS2,
     driver_accel_limit_mps2,
+    profile_altitude_m,
     profile_to_cycle,
     read_vecto_csv,
     read_vecto_profile,
     STALL_SPEED_MPS,
     VECTO_COLUMNS,
     VectoProfile,
+    vecto_step_grade,
 )
 from optikit.data.vecto.files import (
     check_map_covers_full_load,
@@ -81,7 +83,7 @@ from optikit.data.vecto.job import (
 __all__ = [
     # profile (the former module optikit.data.vecto)
     "VECTO_COLUMNS", "VectoProfile", "read_vecto_profile", "profile_to_cycle", "read_vecto_csv",
-    "driver_accel_limit_mps2", "A_BRAKE_DEFAULT_MPS2", "STALL_SPEED_MPS",
+    "driver_accel_limit_mps2", "A_BRAKE_DEFAULT_MPS2", "STALL_SPEED_MPS", "profile_altitude_m", "vecto_step_grade",
     # component files
     "VectoFileError", "VectoCycleError", "VectoFullLoadCurve", "read_vemp", "VectoDragCurve", "read_vemd",
     "VectoPowerMap", "read_vemo", "VectoMotorVoltageLevel", "VectoMotorFile", "read_vem",

@@ -130,7 +130,7 @@ from optikit.data.cycle import Cycle
 from optikit.data.vecto._driver_c import C_SOURCE
 from optikit.data.vecto.cycles import VectoAccelerationLimits, read_vacc
 from optikit.data.vecto.job import GENERIC_E2_JOB, GRAVITY_MPS2, VectoJob, VectoLookAhead
-from optikit.data.vecto.profile import VectoProfile
+from optikit.data.vecto.profile import VectoProfile, profile_altitude_m
 from optikit.errors import ConfigError, CycleError
 from optikit.units import MPS_PER_KMH, KMH_PER_MPS
 
@@ -462,7 +462,7 @@ def _prepare(profile: VectoProfile) -> _Prepared:
     vt[-1] = 0.0
     stop_row[-1] = True  # the truck ends at rest
     g = np.ascontiguousarray(profile.grade, dtype=float)
-    h = np.concatenate(([0.0], np.cumsum(np.diff(s) * g[:-1])))
+    h = profile_altitude_m(s, g)
     stand0 = float(stand[0]) if stop_row[0] and stand[0] > 0 else (1.0 if profile.target_speed_mps[0] == 0 else 0.0)
     # change points: every stop after the first row, and every row whose effective target differs from the row before
     idx = np.arange(1, n)

@@ -109,6 +109,8 @@ __all__ = [
     "driver_accel_limit_mps2",
     "A_BRAKE_DEFAULT_MPS2",
     "STALL_SPEED_MPS",
+    "profile_altitude_m",
+    "vecto_step_grade",
 ]
 
 #: Columns of a distance-based profile; the last one is optional.
@@ -311,6 +313,37 @@ def _check_accel(values, what: str, where_m: np.ndarray, label: str) -> np.ndarr
         i = int(bad[0])
         raise CycleError(f"{what} returned {float(a[i])} at {where_m[i]:g} m; it must be a finite acceleration", label)
     return a
+
+
+def profile_altitude_m(distance_m, grade) -> np.ndarray:
+    """Altitude at each row of a profile, 0 at the first: ``Δh = Δs · grade`` of each stretch. [m]"""
+    return np.concatenate(([0.0], np.cumsum(np.diff(distance_m) * np.asarray(grade, dtype=float)[:-1])))
+
+
+def vecto_step_grade(cycle: Cycle) -> np.ndarray | None:
+    """VECTO's gradient of each step of a cycle driven from a distance-based profile, else None. [-]
+
+    ``Δh/Δs`` between the step's ends on the profile's altitude
+    (:func:`profile_altitude_m`, linear between rows; VECTO's
+    ``ComputeGradient``): the VECTO driver's own ``meta['step_grade']`` when it
+    drove the cycle, else from the samples' distances
+    (``meta['distance_at_sample_m']``) of :func:`profile_to_cycle`.  A step
+    that covers no distance keeps the mean of its samples.
+    """
+    meta = cycle.meta
+    n = cycle.n_steps
+    if "step_grade" in meta and len(meta["step_grade"]) >= n:
+        return np.asarray(meta["step_grade"][:n], dtype=float)
+    if not all(k in meta for k in ("distance_at_sample_m", "profile_distance_m", "profile_grade")):
+        return None
+    s = np.asarray(meta["distance_at_sample_m"], dtype=float)[: n + 1]
+    if s.size != n + 1:
+        return None
+    ps = np.asarray(meta["profile_distance_m"], dtype=float)
+    alt = np.interp(s, ps, profile_altitude_m(ps, meta["profile_grade"]))
+    ds = np.diff(s)
+    mean = 0.5 * (cycle.grade[1:] + cycle.grade[:-1])
+    return np.where(ds > 1e-9, np.diff(alt) / np.where(ds > 1e-9, ds, 1.0), mean)
 
 
 # --------------------------------------------------------------------------- the compiled loop
