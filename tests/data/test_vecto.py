@@ -319,9 +319,8 @@ segment = st.tuples(
 )
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(segs=st.lists(segment, min_size=1, max_size=8), dt=st.sampled_from([1.0, 0.5, 2.0]))
-def test_property_never_above_target_distance_preserved(tmp_path, segs, dt):
+def segment_rows(segs) -> list[str]:
+    """Profile rows of drawn segments (a first segment at 40 km/h when every target is a stop), ending at rest."""
     if all(v == 0.0 for _, v, _, _ in segs):
         segs = [(segs[0][0], 40.0, segs[0][2], segs[0][3])] + segs[1:]
     rows, s = [], 0
@@ -329,7 +328,13 @@ def test_property_never_above_target_distance_preserved(tmp_path, segs, dt):
         rows.append(f"{s},{v},{g},{stop}")
         s += length
     rows.append(f"{s},0,0,0")
-    p = write(tmp_path, rows, name="h.csv")
+    return rows
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(segs=st.lists(segment, min_size=1, max_size=8), dt=st.sampled_from([1.0, 0.5, 2.0]))
+def test_property_never_above_target_distance_preserved(tmp_path, segs, dt):
+    p = write(tmp_path, segment_rows(segs), name="h.csv")
     prof = read_vecto_profile(p)
     c = profile_to_cycle(prof, dt_s=dt)
     check_trace(c)
@@ -503,14 +508,7 @@ def test_callback_calls_do_not_grow_with_the_profile():
 @given(segs=st.lists(segment, min_size=1, max_size=8), dt=st.sampled_from([1.0, 0.5, 2.0]),
        substep=st.sampled_from([1.0, 0.37, 2.5]), power_w=st.sampled_from([120e3, 250e3, 400e3]))
 def test_property_compiled_equals_python(tmp_path, segs, dt, substep, power_w):
-    if all(v == 0.0 for _, v, _, _ in segs):
-        segs = [(segs[0][0], 40.0, segs[0][2], segs[0][3])] + segs[1:]
-    rows, s = [], 0
-    for length, v, g, stop in segs:
-        rows.append(f"{s},{v},{g},{stop}")
-        s += length
-    rows.append(f"{s},0,0,0")
-    prof = read_vecto_profile(write(tmp_path, rows, name="c.csv"))
+    prof = read_vecto_profile(write(tmp_path, segment_rows(segs), name="c.csv"))
     tr = with_casadi_form(truck_accel, (70e3, power_w, 20e3, 0.006, 3.6))
     for traction in (None, tr):
         c = profile_to_cycle(prof, dt_s=dt, substep_m=substep, traction_accel_mps2=traction)
