@@ -40,7 +40,7 @@ from optikit.backward.model import BackwardModel
 from optikit.components import battery_map, vecto_truck as vt
 from optikit.studies.co_design_exact import ratio_keys, requirement_function
 from optikit.studies.co_design_losses import map_axle_coefficients
-from optikit.studies.convex_model import FAMILIES, KW, RELAXABLE, ConvexModel, DesignSpace, _scatter
+from optikit.studies.convex_model import FAMILIES, KW, ConvexModel, DesignSpace, _scatter
 from optikit.studies.requirements import Requirements
 
 __all__ = ["BatteryLossFit", "battery_loss_fit", "MapConvexModel", "demand_coefficients", "build_map_model"]
@@ -176,11 +176,7 @@ class MapConvexModel(ConvexModel):
         """The cvxpy problem for the current ratios, weights and set of limited rows."""
         sp, a, k = self.space, self.rows, self.coef
         na = a.size
-        self.s = s = cp.Variable(name="scale", pos=True)
-        self.e = e = cp.Variable(name="battery_kwh", pos=True)
-        z = {f: cp.Variable(nonneg=True, name=f"slack {f}") for f in RELAXABLE} if self._phase_one else {}
-        self._slack = z
-        mass_t = sp.mass_kg(s, e) / KW
+        s, e, z, mass_t = self._design_variables()
         demand_kn = self.f0_n[a] / KW + mass_t * self.f1_n_per_kg[a] + s * (self.f2_n[a] / KW)
         on = self._on
         lo, hi = self.force_lo_n[a], self.force_hi_n[a]

@@ -358,15 +358,19 @@ class ConvexModel:
         p_mech = f_ref * self.steps["speed_mps"][a] / KW
         return (p_mech > 0.5 * sp.c_rate_discharge_per_h * e_guess) | (p_mech < -0.5 * sp.c_rate_charge_per_h * e_guess)
 
-    def _assemble(self) -> None:
-        """The cvxpy problem for the current ratios, weights and set of limited steps."""
-        sp, a = self.space, self.rows
-        na = a.size
+    def _design_variables(self):
+        """The design variables ``s`` and ``E`` [kWh], the phase-one slacks and the mass [t] (affine in both)."""
         self.s = s = cp.Variable(name="scale", pos=True)
         self.e = e = cp.Variable(name="battery_kwh", pos=True)
         z = {f: cp.Variable(nonneg=True, name=f"slack {f}") for f in RELAXABLE} if self._phase_one else {}
         self._slack = z
-        mass_t = sp.mass_kg(s, e) / KW
+        return s, e, z, self.space.mass_kg(s, e) / KW
+
+    def _assemble(self) -> None:
+        """The cvxpy problem for the current ratios, weights and set of limited steps."""
+        sp, a = self.space, self.rows
+        na = a.size
+        s, e, z, mass_t = self._design_variables()
         f0, f1 = self.f0_n[a] / KW, self.f1_n_per_kg[a]
         demand_kn = f0 + mass_t * f1
         single = len(self.axles) == 1
